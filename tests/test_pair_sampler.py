@@ -1,0 +1,229 @@
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
+
+import torchrl_sors.pair_sampler as pair_sampler_module
+from torchrl_sors import TrajectoryPairSampler
+
+
+def buffers(storage, **sampler_kwargs):
+    sampler = TrajectoryPairSampler(**sampler_kwargs)
+    sac_rb = TensorDictReplayBuffer(storage=storage, batch_size=100)
+    pair_rb = TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=sampler.num_pairs)
+    return sampler, sac_rb, pair_rb
+
+
+def intact_episodes(storage) -> set[int]:
+    """Ground truth by brute force: trajectories stored with every step from 0 to their done."""
+    data = storage[: len(storage)]
+    traj = data["collector", "traj_ids"]
+    out = set()
+    for t in traj.unique().tolist():
+        rows = data[traj == t]
+        steps = rows["step_count"].reshape(-1).sort().values
+        if steps[0] == 0 and (steps == torch.arange(len(steps))).all() and rows["next", "done"].any():
+            out.add(t)
+    return out
+
+
+def episodes_of(sample):
+    ids = sample["episode_id"]
+    return [sample[ids == e] for e in range(int(ids.max()) + 1)]
+
+
+def check_whole_episode(ep):
+    steps = ep["step_count"].reshape(-1)
+    assert (steps == torch.arange(len(steps))).all(), "steps are whole and in time order"
+    assert ep["next", "done"][-1].all() and not ep["next", "done"][:-1].any()
+    assert (ep["collector", "traj_ids"] == ep["collector", "traj_ids"][0]).all()
+    ret = ep["episode_return"]
+    assert (ret == ret[0]).all()
+    torch.testing.assert_close(ep["next", "reward"].sum(), ret[0], rtol=1e-5, atol=1e-4)
+    # the delayed return is the dense return on a complete episode
+    torch.testing.assert_close(ep["next", "dense_reward"].sum(), ret[0], rtol=1e-4, atol=1e-3)
+
+
+@pytest.mark.parametrize("capacity", [10_000, 700])  # no overwrite / heavy circular overwrite
+def test_only_complete_intact_episodes_with_interleaved_envs(hopper_batches, capacity):
+    storage = LazyTensorStorage(capacity)
+    sampler, sac_rb, pair_rb = buffers(storage, num_pairs=8)
+    assert pair_rb._storage is sac_rb._storage  # one storage: every step held once
+    for batch in hopper_batches:  # 3 envs interleave their steps in every write
+        sac_rb.extend(batch)
+        truth = intact_episodes(storage)
+        assert sampler.num_episodes == len(truth)
+        if sampler.ready:
+            sample = pair_rb.sample()
+            assert set(sample["collector", "traj_ids"].unique().tolist()) <= truth
+    assert sampler.num_episodes > 10
+    for ep in episodes_of(pair_rb.sample()):
+        check_whole_episode(ep)
+
+
+def test_sample_layout_no_padding_and_labels(hopper_batches):
+    storage = LazyTensorStorage(10_000)
+    sampler, sac_rb, pair_rb = buffers(storage, num_pairs=5, num_members=4)
+    for batch in hopper_batches:
+        sac_rb.extend(batch)
+    sample = pair_rb.sample()
+    episodes = episodes_of(sample)
+    assert len(episodes) == 2 * 5 * 4
+    assert sample.numel() == sum(ep.numel() for ep in episodes)  # only real steps
+    assert (sample["episode_id"].diff() >= 0).all()  # episodes are contiguous blocks
+    for e, ep in enumerate(episodes):
+        check_whole_episode(ep)
+        assert (ep["member_id"] == e // 10).all()
+    for i in range(0, len(episodes), 2):
+        first, second = episodes[i], episodes[i + 1]
+        r1, r2 = first["episode_return"][0], second["episode_return"][0]
+        assert first["collector", "traj_ids"][0] != second["collector", "traj_ids"][0], "distinct episodes"
+        expected = 1.0 if r1 > r2 else 0.0 if r1 < r2 else 0.5
+        assert (first["pair_label"] == expected).all() and (second["pair_label"] == expected).all()
+    _, sac_rb, shared_rb = buffers(LazyTensorStorage(10_000), num_pairs=5)
+    for batch in hopper_batches[:10]:
+        sac_rb.extend(batch)
+    assert "member_id" not in shared_rb.sample().keys()  # one set of pairs shared by all members
+
+
+def _episodes(lengths, returns, first_traj=0):
+    """Hand-made flat steps of consecutive episodes; each episode's return sits on its last step."""
+    traj, reward, done = [], [], []
+    for k, (length, ret) in enumerate(zip(lengths, returns)):
+        traj += [first_traj + k] * length
+        reward += [0.0] * (length - 1) + [ret]
+        done += [False] * (length - 1) + [True]
+    n = len(traj)
+    return TensorDict(
+        {
+            "observation": torch.arange(n, dtype=torch.float32)[:, None],
+            "collector": {"traj_ids": torch.tensor(traj)},
+            "next": {"reward": torch.tensor(reward)[:, None], "done": torch.tensor(done)[:, None]},
+        },
+        batch_size=[n],
+    )
+
+
+def test_ties_get_half_label_and_discount():
+    storage = LazyTensorStorage(100)
+    sampler, rb, pair_rb = buffers(storage, num_pairs=4)
+    rb.extend(_episodes([3, 3], [2.0, 2.0]))
+    sample = pair_rb.sample()
+    assert (sample["pair_label"] == 0.5).all()
+
+    storage = LazyTensorStorage(100)
+    sampler, rb, pair_rb = buffers(storage, num_pairs=4, discount=0.5)
+    rb.extend(_episodes([3, 1], [4.0, 1.5]))  # discounted: 4 * 0.25 = 1.0 < 1.5
+    sample = pair_rb.sample()
+    returns = sorted(set(sample["episode_return"].tolist()))
+    assert returns == [1.0, 1.5]
+    longer_first = sample["episode_id"][sample["episode_return"] == 1.0] % 2 == 0
+    labels = sample["pair_label"][sample["episode_return"] == 1.0]
+    assert (labels[longer_first] == 0.0).all() and (labels[~longer_first] == 1.0).all()
+
+
+def test_pairs_are_uniform_over_distinct_episodes():
+    storage = LazyTensorStorage(1000)
+    sampler, rb, pair_rb = buffers(storage, num_pairs=50)
+    rb.extend(_episodes([2, 3, 4, 5, 6], [1.0, 2.0, 3.0, 4.0, 5.0]))
+    torch.manual_seed(0)
+    counts = torch.zeros(5)
+    for _ in range(200):
+        sample = pair_rb.sample()
+        firsts = sample[sample.get("episode_id").diff(prepend=torch.tensor([-1])) != 0]
+        traj = firsts["collector", "traj_ids"].view(-1, 2)
+        assert (traj[:, 0] != traj[:, 1]).all()
+        counts += torch.bincount(traj.reshape(-1), minlength=5)
+    share = counts / counts.sum()
+    assert (share - 0.2).abs().max() < 0.02, share
+
+
+def test_partial_overwrite_and_open_episodes_never_sampled():
+    storage = LazyTensorStorage(10)
+    sampler, rb, pair_rb = buffers(storage, num_pairs=20)
+    rb.extend(_episodes([4, 4], [1.0, 2.0]))  # episodes 0 and 1 use slots 0..7
+    assert sampler.num_episodes == 2
+    rb.extend(_episodes([3], [5.0], first_traj=2)[:2])  # episode 2 opens, not done: slots 8, 9
+    assert sampler.num_episodes == 2
+    rb.extend(_episodes([3], [5.0], first_traj=2)[2:])  # its end overwrites slot 0 of episode 0
+    assert sampler.num_episodes == 2  # episode 0 is gone, episode 2 complete
+    sample = pair_rb.sample()
+    assert set(sample["collector", "traj_ids"].tolist()) == {1, 2}
+    rb.extend(_episodes([6], [1.0], first_traj=3)[:5])  # overwrites 1..5: episode 1 loses steps
+    assert not sampler.ready
+    with pytest.raises(RuntimeError, match="at least 2"):
+        pair_rb.sample()
+    # an episode longer than the storage overwrites itself and is never complete
+    rb.extend(_episodes([6], [1.0], first_traj=3)[5:])
+    rb.extend(_episodes([12], [1.0], first_traj=4))
+    assert sampler.num_episodes == 0
+
+
+def test_bookkeeping_reads_only_written_rows(hopper_batches, monkeypatch):
+    rows_read = []
+    original = pair_sampler_module._read
+    monkeypatch.setattr(
+        pair_sampler_module, "_read", lambda storage, index, keys: rows_read.append(index.numel()) or original(storage, index, keys)
+    )
+    storage = LazyTensorStorage(700)
+    sampler, sac_rb, pair_rb = buffers(storage, num_pairs=10)
+    for batch in hopper_batches:
+        sac_rb.extend(batch)
+        for _ in range(3):
+            pair_rb.sample()
+    assert sum(rows_read) == sum(batch.numel() for batch in hopper_batches)
+
+
+def test_memmap_storage_and_state_roundtrip(hopper_batches, tmp_path):
+    storage = LazyMemmapStorage(2000, scratch_dir=tmp_path / "mm")
+    sampler, sac_rb, pair_rb = buffers(storage, num_pairs=6, num_members=2)
+    for batch in hopper_batches:
+        sac_rb.extend(batch)
+    for ep in episodes_of(pair_rb.sample()):
+        check_whole_episode(ep)
+
+    sac_rb.dumps(tmp_path / "rb")
+    sampler.dumps(tmp_path / "pairs")
+    storage2 = LazyMemmapStorage(2000, scratch_dir=tmp_path / "mm2")
+    sampler2, sac_rb2, pair_rb2 = buffers(storage2, num_pairs=6, num_members=2)
+    sac_rb2.loads(tmp_path / "rb")
+    sampler2.loads(tmp_path / "pairs")
+    assert sampler2.num_episodes == sampler.num_episodes
+    torch.manual_seed(3)
+    a = pair_rb.sample()
+    torch.manual_seed(3)
+    b = pair_rb2.sample()
+    assert (a["index"] == b["index"]).all()
+    # bookkeeping goes on after a reload: the open episodes are finished by later writes
+    more = list(hopper_batches)[:5]
+    for batch in more:
+        sac_rb.extend(batch)
+        sac_rb2.extend(batch)
+    assert sampler2.num_episodes == sampler.num_episodes
+
+
+def test_bad_arguments_and_input():
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(ValueError, match="num_pairs"):
+            TrajectoryPairSampler(num_pairs=bad)
+    with pytest.raises(ValueError, match="num_members"):
+        TrajectoryPairSampler(num_members=0)
+    with pytest.raises(ValueError, match="discount"):
+        TrajectoryPairSampler(discount=1.5)
+    storage = LazyTensorStorage(100)
+    sampler = TrajectoryPairSampler(num_pairs=3)
+    rb = TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=4)
+    rb.extend(_episodes([2, 2], [1.0, 0.0]))
+    with pytest.raises(ValueError, match="batch_size=4"):
+        rb.sample()
+    with pytest.raises(KeyError, match="traj_ids"):
+        TensorDictReplayBuffer(storage=LazyTensorStorage(10), sampler=TrajectoryPairSampler(), batch_size=10).extend(
+            TensorDict(observation=torch.zeros(3, 1), batch_size=[3])
+        )
+    reused = _episodes([2, 2], [1.0, 0.0])
+    reused["collector", "traj_ids"] = torch.full((4,), 7)  # two episodes under one id in one write
+    with pytest.raises(ValueError, match="trajectory id 7"):
+        rb.extend(reused)
+    fresh = TensorDictReplayBuffer(storage=LazyTensorStorage(10), sampler=TrajectoryPairSampler(), batch_size=10)
+    with pytest.raises(ValueError, match="reshape"):  # a [B, T] batch would be stored as B items
+        fresh.extend(_episodes([2, 2], [1.0, 0.0]).reshape(2, 2))

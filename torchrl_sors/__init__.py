@@ -1,0 +1,20 @@
+"""torchrl_sors: Self-supervised Online Reward Shaping (SORS) as TorchRL components."""
+
+from torchrl_sors.delayed_reward import DelayedReward
+from torchrl_sors.pair_sampler import TrajectoryPairSampler
+from torchrl_sors.preference_loss import PreferenceLoss, bradley_terry_loss, episode_returns
+from torchrl_sors.reward_ensemble import REWARD_PRESETS, RewardEnsemble
+from torchrl_sors.reward_relabel import RewardRelabel
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "DelayedReward",
+    "TrajectoryPairSampler",
+    "RewardEnsemble",
+    "REWARD_PRESETS",
+    "PreferenceLoss",
+    "RewardRelabel",
+    "episode_returns",
+    "bradley_terry_loss",
+]
