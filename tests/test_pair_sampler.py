@@ -83,7 +83,7 @@ def test_sample_layout_no_padding_and_labels(hopper_batches):
     _, sac_rb, shared_rb = buffers(LazyTensorStorage(10_000), num_pairs=5)
     for batch in hopper_batches[:10]:
         sac_rb.extend(batch)
-    assert "member_id" not in shared_rb.sample().keys()  # one set of pairs shared by all members
+    assert "member_id" not in shared_rb.sample()  # one set of pairs shared by all members
 
 
 def _episodes(lengths, returns, first_traj=0):
@@ -162,9 +162,12 @@ def test_partial_overwrite_and_open_episodes_never_sampled():
 def test_bookkeeping_reads_only_written_rows(hopper_batches, monkeypatch):
     rows_read = []
     original = pair_sampler_module._read
-    monkeypatch.setattr(
-        pair_sampler_module, "_read", lambda storage, index, keys: rows_read.append(index.numel()) or original(storage, index, keys)
-    )
+
+    def counting_read(storage, index, keys):
+        rows_read.append(index.numel())
+        return original(storage, index, keys)
+
+    monkeypatch.setattr(pair_sampler_module, "_read", counting_read)
     storage = LazyTensorStorage(700)
     sampler, sac_rb, pair_rb = buffers(storage, num_pairs=10)
     for batch in hopper_batches:

@@ -317,6 +317,7 @@ class TrajectoryPairSampler(Sampler):
     def state_dict(self) -> dict:
         self._compact()
         opened = list(self._open.items())
+        no_slots = torch.empty(0, dtype=torch.int64)
         return {
             "slot_uid": self._slot_uid,
             "next_uid": self._next_uid,
@@ -329,7 +330,7 @@ class TrajectoryPairSampler(Sampler):
             "open_length": torch.tensor([e.length for _, e in opened], dtype=torch.int64),
             "open_return": torch.tensor([e.ret for _, e in opened], dtype=torch.float64),
             "open_broken": torch.tensor([e.broken for _, e in opened], dtype=torch.bool),
-            "open_slots": torch.cat([torch.cat(e.chunks) for _, e in opened]) if opened else torch.empty(0, dtype=torch.int64),
+            "open_slots": torch.cat([torch.cat(e.chunks) for _, e in opened]) if opened else no_slots,
         }
 
     def load_state_dict(self, state_dict: dict) -> None:

@@ -47,7 +47,8 @@ class RewardRelabel(Transform):
         >>> _ = rb.extend(TensorDict(observation=torch.randn(10, 3), action=torch.randn(10, 1),
         ...     next=TensorDict(reward=torch.zeros(10, 1), batch_size=[10]), batch_size=[10]))
         >>> batch = rb.sample()
-        >>> torch.allclose(batch["next", "learned_reward"], net.reward(torch.cat([batch["observation"], batch["action"]], -1)))
+        >>> x = torch.cat([batch["observation"], batch["action"]], -1)
+        >>> torch.allclose(batch["next", "learned_reward"], net.reward(x))
         True
         >>> bool((batch["next", "reward"] == 0).all()), net.training
         (True, True)

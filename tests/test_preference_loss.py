@@ -1,0 +1,143 @@
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from tests.conftest import collect
+from torchrl_sors import PreferenceLoss, RewardEnsemble, TrajectoryPairSampler, bradley_terry_loss, episode_returns
+
+
+def tiny_batch(member_id=None):
+    # 3 pairs: (ep0 3 steps, ep1 2 steps) label 1, (ep2, ep3) label 0, (ep4, ep5) tie
+    episode_id = torch.tensor([0, 0, 0, 1, 1, 2, 3, 3, 4, 4, 5])
+    label_of_pair = torch.tensor([1.0, 0.0, 0.5])
+    td = TensorDict(
+        observation=torch.randn(11, 3),
+        action=torch.randn(11, 2),
+        episode_id=episode_id,
+        pair_label=label_of_pair[episode_id // 2],
+        batch_size=[11],
+    )
+    if member_id is not None:
+        td["member_id"] = member_id
+    return td
+
+
+def bce(logit, label):  # by hand: -[y log s(d) + (1 - y) log(1 - s(d))]
+    s = 1 / (1 + math.exp(-logit))
+    return -(label * math.log(s) + (1 - label) * math.log(1 - s))
+
+
+def test_functional_pieces_by_hand():
+    rewards = torch.tensor([1.0, 2.0, 0.5, -1.0, 3.0])
+    episode_id = torch.tensor([0, 0, 0, 1, 1])
+    assert episode_returns(rewards, episode_id, 2).tolist() == [3.5, 2.0]
+    discounted = episode_returns(rewards, episode_id, 2, discount=0.5)
+    torch.testing.assert_close(discounted, torch.tensor([1 + 1 + 0.125, -1 + 1.5]))
+    loss = bradley_terry_loss(torch.tensor([3.5, 2.0, 0.0, 1.0]), torch.tensor([1.0, 0.5]))
+    torch.testing.assert_close(loss, torch.tensor([bce(1.5, 1.0), bce(-1.0, 0.5)]))
+
+
+def test_loss_equals_hand_computed_value_shared_pairs():
+    torch.manual_seed(0)
+    net = RewardEnsemble(5, num_members=3)
+    td = tiny_batch()
+    out = PreferenceLoss(net)(td)
+    r = net.member_rewards(torch.cat([td["observation"], td["action"]], -1)).detach()  # [K, T]
+    expected, correct, decided = 0.0, 0, 0
+    for k in range(3):
+        R = [float(r[k][td["episode_id"] == e].sum()) for e in range(6)]
+        for p, label in enumerate([1.0, 0.0, 0.5]):
+            d = R[2 * p] - R[2 * p + 1]
+            expected += bce(d, label) / 9
+            if label != 0.5:
+                decided += 1
+                correct += (d > 0) == (label > 0.5)
+    assert out["loss_preference"].item() == pytest.approx(expected, rel=1e-5)
+    assert out["accuracy"].item() == pytest.approx(correct / decided)
+    assert not out["accuracy"].requires_grad and not out["return_gap"].requires_grad
+
+
+def test_per_member_pairs_match_a_loop_over_members_and_grads_reach_all():
+    torch.manual_seed(1)
+    net = RewardEnsemble(5, num_members=3, hidden_sizes=(16,))
+    member_id = torch.tensor([0, 0, 0, 0, 0, 1, 1, 1, 2, 2, 2])  # pair p belongs to member p
+    td = tiny_batch(member_id)
+    out = PreferenceLoss(net)(td)
+    x = torch.cat([td["observation"], td["action"]], -1)
+    r_all = net.member_rewards(x).detach()
+    losses = []
+    for k, label in enumerate([1.0, 0.0, 0.5]):  # reference: member k on its own pair only
+        own = r_all[k]
+        R = [own[td["episode_id"] == e].sum() for e in (2 * k, 2 * k + 1)]
+        losses.append(bce(float(R[0] - R[1]), label))
+    assert out["loss_preference"].item() == pytest.approx(sum(losses) / 3, rel=1e-5)
+    out["loss_preference"].backward()
+    for layer in net.layers:
+        grad_per_member = layer.weight.grad.flatten(1).abs().sum(1)
+        assert (grad_per_member > 0).all()
+    assert (net.head.grad.abs().sum(1) > 0).all()
+
+
+def test_shared_pairs_gradients_reach_every_member():
+    net = RewardEnsemble(5, num_members=4)
+    PreferenceLoss(net)(tiny_batch())["loss_preference"].backward()
+    assert (net.layers[0].weight.grad.flatten(1).abs().sum(1) > 0).all()
+
+
+def test_keys_validation_and_non_finite():
+    net = RewardEnsemble(5, num_members=2)
+    loss = PreferenceLoss(net)
+    td = tiny_batch().rename_key_("pair_label", "label")
+    loss.set_keys(pair_label="label")
+    assert "label" in loss.in_keys
+    loss(td)
+    with pytest.raises(ValueError):
+        loss.set_keys(not_a_key="x")
+    with pytest.raises(ValueError, match="member_id"):
+        PreferenceLoss(net)(tiny_batch(torch.full((11,), 3)))
+    with pytest.raises(ValueError, match="discount"):
+        PreferenceLoss(net, discount=0.0)
+    with pytest.raises(ValueError, match="reduction"):
+        PreferenceLoss(net, reduction="max")
+    with torch.no_grad():
+        net.layers[0].weight[0, 0, 0] = float("nan")
+    with pytest.raises(FloatingPointError, match="non-finite"):
+        PreferenceLoss(net)(tiny_batch())
+
+
+def _pair_buffer(frames, seed, *, num_pairs, num_members=None):
+    storage = LazyTensorStorage(frames)
+    sampler = TrajectoryPairSampler(num_pairs=num_pairs, num_members=num_members)
+    pair_rb = TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=num_pairs)
+    for batch in collect(1, frames, frames_per_batch=200, seed=seed):
+        pair_rb.extend(batch)
+    return sampler, pair_rb
+
+
+def test_learns_to_rank_held_out_hopper_episodes():
+    """A few hundred SGD steps on random-policy Hopper pairs order held-out episodes >= 80 %."""
+    torch.manual_seed(0)
+    train_sampler, train_rb = _pair_buffer(6000, 0, num_pairs=10, num_members=4)
+    _, test_rb = _pair_buffer(3000, 1, num_pairs=200)
+    assert train_sampler.num_episodes > 50
+    from torchrl.envs import GymEnv
+
+    obs_dim = GymEnv("Hopper-v5").observation_spec["observation"].shape[-1]
+    net = RewardEnsemble(obs_dim + 3)
+    loss_fn = PreferenceLoss(net)
+    optim = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-5)
+    evaluate = PreferenceLoss(net)
+    with torch.no_grad():
+        before = evaluate(test_rb.sample())["accuracy"].item()
+    for _ in range(300):
+        loss = loss_fn(train_rb.sample())["loss_preference"]
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+    with torch.no_grad():
+        after = evaluate(test_rb.sample())["accuracy"].item()
+    print(f"held-out pair accuracy: {before:.3f} before, {after:.3f} after 300 SGD steps")
+    assert after >= 0.8, (before, after)
