@@ -143,7 +143,7 @@ class DelayedReward(Transform):
         if self.delay is not None:
             pay = pay | (count % self.delay == 0)
         zero = torch.zeros_like(acc)
-        next_tensordict.set(self.dense_reward_key, acc)
+        next_tensordict.set(self.dense_reward_key, reward)
         next_tensordict.set(self.out_keys[0], torch.where(pay, acc, zero))
         next_tensordict.set(self.accumulator_key, torch.where(pay, zero, acc))
         next_tensordict.set(self.count_key, count)

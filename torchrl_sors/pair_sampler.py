@@ -313,6 +313,24 @@ class TrajectoryPairSampler(Sampler):
             info["member_id"] = episode_id // (2 * self.num_pairs)
         return self._flat[flat_pos], info
 
+    def latest_episodes(self, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The ``n`` (or fewer) most recently completed intact episodes, for diagnostics.
+
+        Returns ``(index, episode_id, returns)``: the storage rows of all their steps (episode by
+        episode, in time order), each row's episode (0 = oldest of them) and their sparse returns.
+        """
+        alive = self._ep_alive[: self._n].nonzero().squeeze(-1)[-n:]
+        flat_pos, episode_id = self._gather_steps(self._ep_offset[alive], self._ep_len[alive])
+        return self._flat[flat_pos], episode_id, self._ep_return[alive].float()
+
+    def drop_open_episodes(self) -> None:
+        """Forgets the unfinished episodes: they will never be sampled.
+
+        For a restart whose env no longer continues them, e.g. a resumed run, whose new collector
+        hands out trajectory ids from 0 again.
+        """
+        self._open.clear()
+
     # ---- persistence ---------------------------------------------------------------------------
     def state_dict(self) -> dict:
         self._compact()

@@ -1,0 +1,18 @@
+# torchrl_sors trainer. Choose an env with +env=NAME (hopper, walker2d, halfcheetah, swimmer, ant,
+# humanoid). Every field is typed and validated by torchrl_sors/config.py (TrainConfig); the
+# defaults are the paper's schedule with the authors' released code where the two differ.
+defaults:
+  - train_schema
+  - override hydra/launcher: joblib
+  - _self_
+
+hydra:
+  run:
+    dir: outputs/${env.name}/${algo}/seed${seed}_${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${env.name}_${algo}_seed${seed}
+  job:
+    chdir: false
+  launcher:
+    n_jobs: 2  # one job per core of this machine; raise it on a bigger one

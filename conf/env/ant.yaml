@@ -1,0 +1,4 @@
+# @package env
+name: ant
+id: Ant-v5
+delay: 20

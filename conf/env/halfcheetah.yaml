@@ -1,0 +1,4 @@
+# @package env
+name: halfcheetah
+id: HalfCheetah-v5
+delay: 20

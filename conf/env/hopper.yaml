@@ -1,0 +1,4 @@
+# @package env
+name: hopper
+id: Hopper-v5
+delay: 20

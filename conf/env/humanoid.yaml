@@ -1,0 +1,4 @@
+# @package env
+name: humanoid
+id: Humanoid-v5
+delay: 20

@@ -1,0 +1,4 @@
+# @package env
+name: swimmer
+id: Swimmer-v5
+delay: 20

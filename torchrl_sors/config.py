@@ -1,0 +1,162 @@
+"""Structured (typed, validated) configs of the trainer, registered in Hydra's ConfigStore.
+
+Hydra/OmegaConf check types when the config is composed (``total_steps=abc`` or ``algo=ppo`` is
+refused naming the field); the ``__post_init__`` checks below refuse invalid values
+(``total_steps=-5``, ``sac.batch_size=0``) when the composed config is turned into these objects.
+Defaults are the paper's schedule; ``preset`` picks the paper text or the authors' released code
+where the two differ (see ``../shared/reference/paper_results.md`` and the README).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import Enum
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING
+
+__all__ = ["Algo", "Preset", "EnvConfig", "SACConfig", "RewardConfig", "LoggerConfig", "TrainConfig", "apply_preset"]
+
+
+class Algo(str, Enum):
+    sors = "sors"  # SAC on the learned reward r_theta
+    sac = "sac"  # SAC on the delayed env reward
+    sac_dense = "sac_dense"  # SAC on the true dense reward (the oracle line of the paper)
+
+
+class Preset(str, Enum):
+    released = "released"  # the authors' public code, which produced the published curves
+    paper = "paper"  # the paper's text
+
+
+def _positive(obj, *names: str, allow_zero: bool = False) -> None:
+    for name in names:
+        value = getattr(obj, name)
+        if value is None:
+            continue
+        if value < 0 or (value == 0 and not allow_zero):
+            bound = ">= 0" if allow_zero else "> 0"
+            raise ValueError(f"config: {type(obj).__name__}.{name}={value!r} is invalid; it must be {bound}.")
+
+
+@dataclass
+class EnvConfig:
+    name: str = MISSING  # short name: hopper, walker2d, ...
+    id: str = MISSING  # gymnasium id, e.g. Hopper-v5
+    delay: int | None = 20  # None: episodic reward, paid at episode end
+    max_episode_steps: int = 1000
+    num_envs: int = 1  # > 1: TorchRL ParallelEnv
+
+    def __post_init__(self):
+        _positive(self, "delay", "max_episode_steps", "num_envs")
+
+
+@dataclass
+class SACConfig:
+    hidden_sizes: list[int] | None = None  # None: from the preset (released 2x256, paper 3x256)
+    batch_size: int = 100
+    update_every: int = 50  # env steps between update rounds
+    updates_per_round: int = 50
+    actor_lr: float = 3e-4
+    qvalue_lr: float | None = None  # None: from the preset (released 1e-3, paper 3e-4)
+    alpha_lr: float = 3e-4
+    gamma: float = 0.99
+    polyak: float = 0.995
+    alpha_init: float = 0.2
+
+    def __post_init__(self):
+        _positive(self, "batch_size", "update_every", "updates_per_round", "actor_lr", "qvalue_lr", "alpha_lr")
+        _positive(self, "alpha_init")
+        if not 0 < self.gamma <= 1 or not 0 <= self.polyak < 1:
+            raise ValueError(f"config: sac.gamma={self.gamma} must be in (0, 1], sac.polyak={self.polyak} in [0, 1).")
+
+
+@dataclass
+class RewardConfig:
+    arch: Preset | None = None  # reward-net architecture; None: same as the run's preset
+    num_members: int = 4
+    update_every: int = 1000  # env steps between reward updates
+    steps_per_update: int = 100
+    num_pairs: int = 10  # per member
+    per_member_pairs: bool | None = None  # None: from the preset (released: yes, paper: shared)
+    lr: float = 1e-3
+    weight_decay: float = 1e-5
+    discount: float | None = None  # of the predicted return; None: from the preset (released 1, paper sac.gamma)
+    kendall_episodes: int = 50  # recent episodes of the Kendall-tau diagnostic
+
+    def __post_init__(self):
+        _positive(self, "num_members", "update_every", "steps_per_update", "num_pairs", "lr", "kendall_episodes")
+        _positive(self, "weight_decay", allow_zero=True)
+        if self.discount is not None and not 0 < self.discount <= 1:
+            raise ValueError(f"config: reward.discount={self.discount} must be in (0, 1].")
+
+
+@dataclass
+class LoggerConfig:
+    wandb: str = "offline"  # offline | online | disabled
+    project: str = "torchrl_sors"
+    log_interval: int = 1000  # env steps between training-metric rows
+    progress: bool = True  # tqdm bar
+
+    def __post_init__(self):
+        if self.wandb not in ("offline", "online", "disabled"):
+            raise ValueError(f"config: logger.wandb={self.wandb!r}; expected offline, online or disabled.")
+        _positive(self, "log_interval")
+
+
+@dataclass
+class TrainConfig:
+    env: EnvConfig = MISSING  # chosen with +env=NAME
+    algo: Algo = Algo.sors
+    preset: Preset = Preset.released
+    seed: int = 0
+    total_steps: int = 1_000_000
+    warmup_steps: int = 2000
+    warmup_policy: str | None = None  # random | policy; None: from the preset (released: policy)
+    buffer_size: int | None = None  # None: total_steps (every step kept, as the paper)
+    eval_interval: int = 10_000
+    eval_episodes: int = 5
+    checkpoint_interval: int = 50_000
+    device: str = "cpu"
+    num_threads: int = 1
+    resume: str | None = None  # a run directory to continue
+    sac: SACConfig = field(default_factory=SACConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+
+    def __post_init__(self):
+        _positive(self, "total_steps", "eval_interval", "eval_episodes", "checkpoint_interval", "num_threads")
+        _positive(self, "buffer_size")
+        _positive(self, "warmup_steps", allow_zero=True)
+        if self.warmup_policy not in (None, "random", "policy"):
+            raise ValueError(f"config: warmup_policy={self.warmup_policy!r}; expected random or policy.")
+        if not (self.device == "cpu" or self.device.startswith("cuda")):
+            raise ValueError(f"config: device={self.device!r}; expected cpu or cuda[:N].")
+        if self.env is not MISSING and self.sac.update_every % self.env.num_envs:
+            raise ValueError(
+                f"config: sac.update_every={self.sac.update_every} must be a multiple of env.num_envs={self.env.num_envs}."
+            )
+
+
+def apply_preset(cfg: TrainConfig) -> TrainConfig:
+    """Fills every ``None`` that a preset decides (in place) and returns ``cfg``."""
+    released = cfg.preset == Preset.released
+    if cfg.sac.hidden_sizes is None:
+        cfg.sac.hidden_sizes = [256, 256] if released else [256, 256, 256]
+    if cfg.sac.qvalue_lr is None:
+        cfg.sac.qvalue_lr = 1e-3 if released else 3e-4
+    if cfg.reward.arch is None:
+        cfg.reward.arch = cfg.preset
+    if cfg.reward.per_member_pairs is None:
+        cfg.reward.per_member_pairs = released
+    if cfg.reward.discount is None:
+        cfg.reward.discount = 1.0 if released else cfg.sac.gamma
+    if cfg.warmup_policy is None:
+        cfg.warmup_policy = "policy" if released else "random"
+    if cfg.buffer_size is None:
+        cfg.buffer_size = cfg.total_steps
+    return cfg
+
+
+def register_configs() -> None:
+    ConfigStore.instance().store(name="train_schema", node=TrainConfig)

@@ -1,0 +1,208 @@
+"""Paper-style SORS figure and results table from training run directories.
+
+Usage::
+
+    python -m torchrl_sors.plot RUN_DIR_OR_PARENT... [--out sors_figure.png] [--table sors_figure.md]
+                                [--ema 0.9] [--steps 25000,50000,75000,100000]
+
+Every directory below the given paths that holds ``config.yaml`` (with ``env.name``, ``algo`` and ``seed``) and
+``logs/scalars/eval/true_return.csv`` (``step,value`` lines, no header) is one run. A duplicated step keeps its
+last value. The figure has one panel per env and one line per algo: the mean over seeds with a +- std band
+(population std, ``ddof=0``). Curves are drawn only at the steps evaluated by *every* seed of an (env, algo)
+group (the intersection of their steps), so a group stops at its shortest seed. ``--ema ALPHA`` smooths each
+seed's curve first (``s_0 = x_0``, ``s_t = ALPHA * s_{t-1} + (1 - ALPHA) * x_t``). The markdown table (also
+printed) gives the unsmoothed mean +- std (n seeds) at each ``--steps`` value, using each seed's last evaluation
+at or before that step ("n/a" if some seed has none); by default, at each group's last shared step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import warnings
+from collections import defaultdict
+from dataclasses import dataclass
+from functools import reduce
+from pathlib import Path
+
+import numpy as np
+from omegaconf import OmegaConf
+
+__all__ = ["Run", "load_runs", "aggregate", "table", "plot", "main"]
+
+CSV = Path("logs", "scalars", "eval", "true_return.csv")
+LABELS = {"sors": "SORS", "sac": "SAC (delayed reward)", "sac_dense": "SAC (dense reward)"}
+COLORS = {"sors": "tab:red", "sac": "tab:blue", "sac_dense": "tab:green"}
+
+
+@dataclass
+class Run:
+    """One training run: its evaluation curve (true return against env steps) and where it came from."""
+
+    env: str
+    algo: str
+    seed: int
+    steps: np.ndarray
+    returns: np.ndarray
+    path: Path
+
+
+def _read_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    values = {}  # step -> value; a repeated step (resumed run) keeps its last value
+    for line in path.read_text().splitlines():
+        try:
+            step, value = line.split(",")
+            values[int(float(step))] = float(value)
+        except ValueError:  # blank, header-like or half-written line
+            continue
+    steps = np.array(sorted(values), dtype=np.int64)
+    return steps, np.array([values[s] for s in steps.tolist()], dtype=np.float64)
+
+
+def load_runs(paths) -> list[Run]:
+    """Finds and loads every run directory at or below ``paths`` (runs without any evaluation are skipped)."""
+    dirs = set()
+    for root in map(Path, paths):
+        dirs.update(c.parent.resolve() for c in [root / "config.yaml", *root.rglob("config.yaml")] if c.is_file())
+    runs = []
+    for d in sorted(d for d in dirs if (d / CSV).is_file()):
+        cfg = OmegaConf.load(d / "config.yaml")
+        meta = {key: OmegaConf.select(cfg, key) for key in ("env.name", "algo", "seed")}
+        if None in meta.values():
+            raise ValueError(f"{d / 'config.yaml'} lacks one of env.name, algo, seed: {meta}")
+        steps, returns = _read_csv(d / CSV)
+        if len(steps) == 0:
+            warnings.warn(f"skipping {d}: no evaluations in {CSV} yet", stacklevel=2)
+            continue
+        runs.append(Run(str(meta["env.name"]), str(meta["algo"]), int(meta["seed"]), steps, returns, d))
+    return runs
+
+
+def _ema(x: np.ndarray, alpha: float) -> np.ndarray:
+    out = np.array(x, dtype=np.float64)
+    for t in range(1, len(out)):
+        out[t] = alpha * out[t - 1] + (1 - alpha) * out[t]
+    return out
+
+
+def _order(key):
+    env, algo = key
+    return env, list(LABELS).index(algo) if algo in LABELS else len(LABELS), algo
+
+
+def _groups(runs) -> dict:
+    groups = defaultdict(list)
+    for run in runs:
+        groups[run.env, run.algo].append(run)
+    return {key: groups[key] for key in sorted(groups, key=_order)}
+
+
+def aggregate(runs, ema: float = 0.0) -> dict:
+    """Maps (env, algo) to (steps, mean, std, n seeds) over the steps that all of the group's seeds evaluated."""
+    result = {}
+    for key, group in _groups(runs).items():
+        shared = reduce(np.intersect1d, [r.steps for r in group])
+        curves = np.stack([_ema(r.returns, ema)[np.isin(r.steps, shared)] for r in group])
+        result[key] = (shared, curves.mean(0), curves.std(0), len(group))
+    return result
+
+
+def table(runs, steps=None) -> str:
+    """Markdown table of the true return, mean +- std (n seeds), per (env, algo) at ``steps``.
+
+    Each seed contributes its last evaluation at or before a step; a cell is "n/a" if some seed has none.
+    With ``steps=None``, there is one column: each group's last shared step (see :func:`aggregate`).
+    """
+    agg = aggregate(runs)
+    header = [str(s) for s in steps] if steps else ["last shared step"]
+    lines = ["| env | algo | " + " | ".join(header) + " |", "|---|---|" + "---|" * len(header)]
+    for (env, algo), group in _groups(runs).items():
+        cells = []
+        shared = agg[env, algo][0]
+        for step in steps or [shared[-1] if len(shared) else None]:  # None: the seeds share no step
+            idx = [-1] if step is None else [np.searchsorted(r.steps, step, side="right") - 1 for r in group]
+            if min(idx) < 0:
+                cells.append("n/a")
+                continue
+            vals = np.array([r.returns[i] for r, i in zip(group, idx)])
+            cells.append(f"{vals.mean():.1f} ± {vals.std():.1f} (n={len(vals)})" + ("" if steps else f" @ {step}"))
+        lines.append(f"| {env} | {LABELS.get(algo, algo)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(runs, out, *, ema: float = 0.0) -> Path:
+    """Draws one panel per env (mean +- std over seeds per algo) and saves it to ``out`` with the Agg backend."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    agg = aggregate(runs, ema)
+    envs = sorted({env for env, _ in agg})
+    fig = Figure(figsize=(4.5 * len(envs), 3.8))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, len(envs), squeeze=False)[0]
+    handles = {}
+    for (env, algo), (steps, mean, std, _n) in agg.items():
+        ax = axes[envs.index(env)]
+        label = LABELS.get(algo, algo)
+        (line,) = ax.plot(steps, mean, color=COLORS.get(algo), marker="o" if len(steps) == 1 else None)
+        ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2, linewidth=0)
+        handles.setdefault(label, line)
+    for env, ax in zip(envs, axes):
+        ax.set(title=env, xlabel="env steps")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("true eval return" + (f" (EMA {ema:g})" if ema else ""))
+    fig.legend(handles.values(), handles.keys(), loc="lower center", ncol=len(handles), frameon=False)
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=150)
+    return out
+
+
+def _ema_arg(text: str) -> float:
+    try:
+        alpha = float(text)
+    except ValueError:
+        alpha = float("nan")
+    if not 0 <= alpha < 1:
+        raise argparse.ArgumentTypeError(f"invalid value {text!r}: need a number with 0 <= ALPHA < 1")
+    return alpha
+
+
+def _steps_arg(text: str) -> list[int]:
+    try:
+        steps = [int(s) for s in text.split(",")]
+    except ValueError:
+        steps = []
+    if not steps or min(steps) < 0:
+        raise argparse.ArgumentTypeError(f"invalid value {text!r}: need comma-separated non-negative integers")
+    return steps
+
+
+def main(argv=None) -> None:
+    """Command-line entry point: ``python -m torchrl_sors.plot RUN_DIR... [options]`` (see the module docstring)."""
+    parser = argparse.ArgumentParser(prog="python -m torchrl_sors.plot", description=(__doc__ or "").split("\n")[0])
+    parser.add_argument("paths", nargs="+", help="run directories or any directories above them")
+    parser.add_argument("--out", type=Path, default=Path("sors_figure.png"), help="PNG to write")
+    parser.add_argument("--table", type=Path, help="markdown table to write (default: --out with .md)")
+    parser.add_argument("--ema", type=_ema_arg, default=0.0, help="EMA smoothing factor in [0, 1) (default 0)")
+    parser.add_argument("--steps", type=_steps_arg, help="comma-separated table steps (default: last shared step)")
+    args = parser.parse_args(argv)
+    missing = [p for p in args.paths if not Path(p).exists()]
+    if missing:
+        parser.error(f"no such path: {', '.join(missing)}")
+    try:
+        runs = load_runs(args.paths)
+    except ValueError as err:
+        parser.error(str(err))
+    if not runs:
+        parser.error(f"no run directories (config.yaml + {CSV}) with evaluations under: {', '.join(args.paths)}")
+    text = table(runs, args.steps)
+    table_path = args.table or args.out.with_suffix(".md")
+    table_path.parent.mkdir(parents=True, exist_ok=True)
+    table_path.write_text(text)
+    print(text, end="")
+    print(f"wrote {plot(runs, args.out, ema=args.ema)} and {table_path} ({len(runs)} runs)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,88 @@
+"""Command line: ``python -m torchrl_sors.train +env=hopper [algo=sors|sac|sac_dense] [key=value ...]``.
+
+Examples::
+
+    python -m torchrl_sors.train +env=walker2d                      # the paper's SORS run, 1M steps
+    python -m torchrl_sors.train +env=hopper +experiment=quick       # about ten minutes
+    python -m torchrl_sors.train +env=hopper env.delay=null          # episodic reward
+    python -m torchrl_sors.train resume=outputs/hopper/sors/seed0_...  # continue a run
+    python -m torchrl_sors.train -m seed=0,1,2 algo=sors,sac +env=hopper   # joblib sweep
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+from pathlib import Path
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+from torchrl_sors.checkpoint import CheckpointError
+from torchrl_sors.config import TrainConfig, apply_preset, register_configs
+
+CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+ENV_CHOICES = sorted(p.stem for p in (Path(CONF_DIR) / "env").glob("*.yaml"))
+
+register_configs()
+
+
+def _fail(message: str, code: int = 2) -> None:
+    print(f"torchrl_sors.train: error: {message}", file=sys.stderr)
+    sys.exit(code)
+
+
+def resolve_config(cfg: DictConfig) -> tuple[TrainConfig, Path]:
+    """The validated config and the run directory (a resumed run keeps its own of both)."""
+    if cfg.resume:
+        run_dir = Path(cfg.resume)
+        saved = run_dir / "config.yaml"
+        if not saved.is_file():
+            _fail(f"resume={cfg.resume!r}: no config.yaml there; expected a run directory of this trainer.")
+        cfg = OmegaConf.merge(OmegaConf.structured(TrainConfig), OmegaConf.load(saved))
+        cfg.resume = str(run_dir)
+    else:
+        if OmegaConf.is_missing(cfg, "env"):
+            _fail(f"choose an env with +env=NAME; choices: {', '.join(ENV_CHOICES)}.")
+        run_dir = Path(HydraConfig.get().runtime.output_dir)
+    try:
+        train_cfg = apply_preset(OmegaConf.to_object(cfg))
+    except ValueError as err:
+        _fail(str(err))
+    return train_cfg, run_dir
+
+
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
+def main(cfg: DictConfig) -> None:
+    from torchrl_sors.trainer import NonFiniteError, Trainer
+
+    train_cfg, run_dir = resolve_config(cfg)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    OmegaConf.save(OmegaConf.structured(train_cfg), run_dir / "config.yaml")
+    try:
+        trainer = Trainer(train_cfg, run_dir)
+    except CheckpointError as err:
+        _fail(f"cannot resume from {run_dir}: {err}")
+
+    def request_stop(signum, frame):
+        trainer.stop_signal = signum
+
+    signal.signal(signal.SIGINT, request_stop)
+    signal.signal(signal.SIGTERM, request_stop)
+    try:
+        metrics = trainer.train()
+    except NonFiniteError as err:
+        _fail(f"{err}. The last good checkpoint is kept in {run_dir / 'checkpoints'}.", code=3)
+    if trainer.stop_signal is not None:
+        print(f"stopped by signal {trainer.stop_signal} at env step {trainer.env_steps}; resume with resume={run_dir}")
+        sys.exit(128 + trainer.stop_signal)
+    print(
+        f"done: {trainer.env_steps} env steps, {trainer.sac_updates} SAC updates, "
+        f"{trainer.reward_updates} reward updates; run dir {run_dir}"
+    )
+    return metrics.get("eval/true_return")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,346 @@
+"""The SORS training loop (and its SAC baselines), readable top to bottom.
+
+One loop serves the paper's three lines: ``algo=sors`` trains SAC on the learned reward r_theta,
+``algo=sac`` on the delayed env reward, ``algo=sac_dense`` on the true dense reward. The schedule
+(Memarian, Goo et al., IROS 2021, Sec. VI; defaults in :mod:`torchrl_sors.config`): after
+``warmup_steps``, every ``reward.update_every`` env steps ``reward.steps_per_update`` SGD steps of
+the preference loss, and every ``sac.update_every`` env steps ``sac.updates_per_round`` SAC
+updates; with SORS the SAC updates start after the first reward update.
+"""
+
+from __future__ import annotations
+
+import uuid
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf
+from torchrl._utils import timeit
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import ExplorationType, set_exploration_type
+from torchrl.record.loggers import CSVLogger
+from tqdm import tqdm
+
+from torchrl_sors.agent import make_sac
+from torchrl_sors.checkpoint import latest_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from torchrl_sors.config import Algo, TrainConfig
+from torchrl_sors.diagnostics import kendall_tau
+from torchrl_sors.envs import make_env
+from torchrl_sors.pair_sampler import TrajectoryPairSampler
+from torchrl_sors.preference_loss import PreferenceLoss, episode_returns
+from torchrl_sors.reward_ensemble import RewardEnsemble
+from torchrl_sors.reward_relabel import RewardRelabel
+
+__all__ = ["Trainer", "NonFiniteError"]
+
+REWARD_KEY = {Algo.sors: "learned_reward", Algo.sac: "reward", Algo.sac_dense: "dense_reward"}
+
+
+class NonFiniteError(FloatingPointError):
+    """A loss, reward or parameter became non-finite; the run stops, keeping its last checkpoint."""
+
+
+def _crossed(before: int, after: int, interval: int) -> bool:
+    """Whether a multiple of ``interval`` lies in ``(before, after]``."""
+    return after // interval > before // interval
+
+
+def _mean(values: list) -> float:
+    return float(torch.tensor(values, dtype=torch.float64).mean()) if values else float("nan")
+
+
+class Trainer:
+    """Builds everything a run needs from a :class:`~torchrl_sors.config.TrainConfig` and trains.
+
+    Writes into ``run_dir``: ``logs/scalars/**.csv`` (TorchRL's CSVLogger), ``wandb/`` (offline
+    by default) and ``checkpoints/``. If ``run_dir`` holds a checkpoint, training continues from it.
+    """
+
+    def __init__(self, cfg: TrainConfig, run_dir: Path):
+        self.cfg, self.run_dir = cfg, Path(run_dir)
+        self.sors = cfg.algo == Algo.sors
+        torch.set_num_threads(cfg.num_threads)
+        torch.manual_seed(cfg.seed)
+        device = cfg.device
+        self.env = make_env(cfg.env, seed=cfg.seed, device=device)
+        self.eval_env = make_env(cfg.env, seed=cfg.seed + 1_000_003, num_envs=1, device=device)
+        self.actor, self.sac_loss, self.sac_optim, self.target_update = make_sac(
+            self.env, cfg.sac, reward_key=REWARD_KEY[cfg.algo], device=device
+        )
+        # One storage for SAC transitions and SORS episodes: every step is held once.
+        self.storage = LazyTensorStorage(cfg.buffer_size, device=device)
+        self.sac_rb = TensorDictReplayBuffer(storage=self.storage, batch_size=cfg.sac.batch_size)
+        if self.sors:
+            rc = cfg.reward
+            self.pairs = TrajectoryPairSampler(
+                num_pairs=rc.num_pairs, num_members=rc.num_members if rc.per_member_pairs else None
+            )
+            self.pair_rb = TensorDictReplayBuffer(storage=self.storage, sampler=self.pairs, batch_size=rc.num_pairs)
+            self.reward_net = RewardEnsemble.from_env(self.env, preset=rc.arch.value, num_members=rc.num_members).to(
+                device
+            )
+            self.sac_rb.append_transform(RewardRelabel(self.reward_net))  # fresh r_theta on every batch
+            self.pref_loss = PreferenceLoss(self.reward_net, discount=rc.discount)
+            decay = [p for n, p in self.reward_net.named_parameters() if not n.endswith("bias")]
+            no_decay = [p for n, p in self.reward_net.named_parameters() if n.endswith("bias")]
+            self.reward_optim = torch.optim.AdamW(
+                [{"params": decay, "weight_decay": rc.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+                lr=rc.lr,
+            )
+        self.env_steps = self.sac_updates = self.reward_updates = self.episodes = 0
+        self.wandb_id = uuid.uuid4().hex[:8]
+        self.stop_signal: int | None = None  # set by a signal handler: checkpoint and stop
+        self._train_returns: list[tuple[float, float]] = []
+        self._metrics: dict[str, float] = {}
+        checkpoint = latest_checkpoint(self.run_dir / "checkpoints")
+        if checkpoint is not None:
+            self.load_state(load_checkpoint(checkpoint))
+        self.loggers = self._make_loggers()
+
+    # ---- the loop ------------------------------------------------------------------------------
+    def train(self) -> dict[str, float]:
+        cfg = self.cfg
+        random_warmup = cfg.warmup_policy == "random" and self.env_steps < cfg.warmup_steps
+        collector = Collector(
+            self.env,
+            self.actor,
+            frames_per_batch=cfg.sac.update_every,
+            total_frames=cfg.total_steps - self.env_steps,
+            init_random_frames=cfg.warmup_steps - self.env_steps if random_warmup else None,
+            exploration_type=ExplorationType.RANDOM,
+        )
+        bar = tqdm(total=cfg.total_steps, initial=self.env_steps, unit="step", disable=not cfg.logger.progress)
+        try:
+            for batch in collector:
+                before, self.env_steps = self.env_steps, self.env_steps + batch.numel()
+                with timeit("replay_extend"):
+                    self.sac_rb.extend(batch.reshape(-1))
+                self._record_episodes(batch)
+                learning = self.env_steps >= cfg.warmup_steps
+                if (
+                    self.sors
+                    and learning
+                    and self.pairs.ready
+                    and _crossed(before, self.env_steps, cfg.reward.update_every)
+                ):
+                    with timeit("reward_update"):
+                        self._update_reward()
+                if learning and (self.reward_updates > 0 or not self.sors):
+                    with timeit("sac_update"):
+                        self._update_sac()
+                collector.update_policy_weights_()
+                self._periodic(before)
+                bar.update(batch.numel())
+                if self.stop_signal is not None:
+                    self.save()
+                    break
+        except FloatingPointError as err:
+            raise NonFiniteError(f"stopped at env step {self.env_steps}: {err}") from None
+        finally:
+            bar.close()
+            collector.shutdown()
+            self._close_loggers()
+        return dict(self._metrics)
+
+    def _periodic(self, before: int) -> None:
+        cfg, now = self.cfg, self.env_steps
+        done = now >= cfg.total_steps
+        if _crossed(before, now, cfg.logger.log_interval) or done:
+            with timeit("logging"):
+                self._log_train()
+        if _crossed(before, now, cfg.eval_interval) or (done and now % cfg.eval_interval):
+            with timeit("eval"):
+                self._evaluate()
+        if _crossed(before, now, cfg.checkpoint_interval) or done:
+            with timeit("checkpoint"):
+                self.save()
+
+    # ---- updates -------------------------------------------------------------------------------
+    def _update_reward(self) -> None:
+        totals = torch.zeros(3)
+        for _ in range(self.cfg.reward.steps_per_update):
+            out = self.pref_loss(self.pair_rb.sample())
+            self.reward_optim.zero_grad()
+            out["loss_preference"].backward()
+            self.reward_optim.step()
+            totals += torch.stack([out["loss_preference"].detach(), out["accuracy"], out["return_gap"]])
+            self.reward_updates += 1
+        self._check_finite("reward network parameters", self.reward_net.parameters())
+        loss, accuracy, gap = (totals / self.cfg.reward.steps_per_update).tolist()
+        self._metrics.update({"reward/loss": loss, "reward/accuracy": accuracy, "reward/return_gap": gap})
+        self._metrics.update(self._reward_diagnostics())
+
+    @torch.no_grad()
+    def _reward_diagnostics(self) -> dict[str, float]:
+        """Kendall tau between learned and true returns of recent episodes, and the reward's scale."""
+        index, episode_id, _ = self.pairs.latest_episodes(self.cfg.reward.kendall_episodes)
+        steps = self.storage[index]
+        n = int(episode_id.max()) + 1
+        learned = self.reward_net.reward(self.reward_net.inputs(steps)).reshape(-1)
+        true = steps["next", "dense_reward"].reshape(-1)
+        tau = kendall_tau(episode_returns(learned, episode_id, n), episode_returns(true, episode_id, n))
+        return {
+            "reward/kendall_tau": tau,
+            "reward/learned_mean": learned.mean().item(),
+            "reward/learned_std": learned.std().item(),
+        }
+
+    def _update_sac(self) -> None:
+        names = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy")
+        totals = torch.zeros(len(names))
+        for _ in range(self.cfg.sac.updates_per_round):
+            with timeit("sac_sample"):
+                batch = self.sac_rb.sample()
+            out = self.sac_loss(batch)
+            loss = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"non-finite SAC loss { ({k: out[k].item() for k in names[:3]}) }")
+            self.sac_optim.zero_grad()
+            loss.backward()
+            self.sac_optim.step()
+            self.target_update.step()
+            totals += torch.stack([out[k].detach().float().reshape(()) for k in names])
+            self.sac_updates += 1
+        self._check_finite("SAC parameters", self.sac_loss.parameters())
+        self._metrics.update({f"sac/{k}": v for k, v in zip(names, (totals / self.cfg.sac.updates_per_round).tolist())})
+
+    @staticmethod
+    def _check_finite(what: str, params) -> None:
+        if not all(torch.isfinite(p).all() for p in params):
+            raise FloatingPointError(f"non-finite {what}")
+
+    # ---- evaluation and logging ----------------------------------------------------------------
+    def _record_episodes(self, batch) -> None:
+        done = batch["next", "done"]
+        true = batch["next", "episode_dense_reward"][done].tolist()
+        delayed = batch["next", "episode_reward"][done].tolist()
+        self._train_returns += list(zip(true, delayed))
+        self.episodes += len(true)
+
+    @torch.no_grad()
+    def _evaluate(self) -> None:
+        true, delayed, lengths = [], [], []
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            for _ in range(self.cfg.eval_episodes):
+                td = self.eval_env.rollout(self.cfg.env.max_episode_steps, self.actor, break_when_any_done=True)
+                true.append(td["next", "dense_reward"].sum().item())
+                delayed.append(td["next", "reward"].sum().item())
+                lengths.append(td.numel())
+        returns = torch.tensor(true)
+        self._log(
+            {
+                "eval/true_return": returns.mean().item(),
+                "eval/true_return_std": returns.std(unbiased=False).item(),
+                "eval/delayed_return": _mean(delayed),
+                "eval/episode_length": _mean(lengths),
+            }
+        )
+
+    def _log_train(self) -> None:
+        metrics = dict(self._metrics)
+        if self._train_returns:
+            true, delayed = zip(*self._train_returns)
+            metrics.update({"train/true_return": _mean(true), "train/delayed_return": _mean(delayed)})
+            self._train_returns.clear()
+        metrics.update(
+            {
+                "counters/sac_updates": self.sac_updates,
+                "counters/reward_updates": self.reward_updates,
+                "counters/episodes": self.episodes,
+            }
+        )
+        metrics.update({f"time/{k}": v for k, v in timeit.todict(percall=False).items()})
+        self._log(metrics)
+
+    def _log(self, metrics: dict[str, float]) -> None:
+        for logger in self.loggers:
+            logger.log_metrics(metrics, step=self.env_steps)
+
+    def _make_loggers(self) -> list:
+        truncate_logs(self.run_dir / "logs" / "scalars", self.env_steps)  # resumed: drop rows after it
+        loggers = [CSVLogger("logs", log_dir=str(self.run_dir))]
+        mode = self.cfg.logger.wandb
+        if mode != "disabled":
+            from torchrl.record.loggers.wandb import WandbLogger
+
+            loggers.append(
+                WandbLogger(
+                    self.run_dir.name,
+                    offline=mode == "offline",
+                    save_dir=str(self.run_dir),
+                    id=self.wandb_id,
+                    project=self.cfg.logger.project,
+                    log_env_packages=False,
+                    resume="allow",
+                    config=OmegaConf.to_container(OmegaConf.structured(self.cfg), resolve=True),
+                )
+            )
+        return loggers
+
+    def _close_loggers(self) -> None:
+        for logger in self.loggers:
+            if type(logger).__name__ == "WandbLogger":
+                logger.experiment.finish()
+
+    # ---- checkpoints ---------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        state = {
+            "env_steps": self.env_steps,
+            "sac_updates": self.sac_updates,
+            "reward_updates": self.reward_updates,
+            "episodes": self.episodes,
+            "algo": self.cfg.algo.value,
+            "env_id": self.cfg.env.id,
+            "wandb_id": self.wandb_id,
+            "sac_loss": self.sac_loss.state_dict(),
+            "sac_optim": self.sac_optim.state_dict(),
+            "replay_buffer": self.sac_rb.state_dict(),
+            "rng": rng_state(),
+        }
+        if self.sors:
+            state.update(
+                pair_sampler=self.pairs.state_dict(),
+                reward_net=self.reward_net.state_dict(),
+                reward_optim=self.reward_optim.state_dict(),
+            )
+        return state
+
+    def load_state(self, state: dict) -> None:
+        from torchrl_sors.checkpoint import CheckpointError
+
+        if (state.get("algo"), state.get("env_id")) != (self.cfg.algo.value, self.cfg.env.id):
+            raise CheckpointError(
+                f"checkpoint is for algo={state.get('algo')} env={state.get('env_id')}, "
+                f"not algo={self.cfg.algo.value} env={self.cfg.env.id}."
+            )
+        self.env_steps, self.sac_updates = state["env_steps"], state["sac_updates"]
+        self.reward_updates, self.episodes, self.wandb_id = (
+            state["reward_updates"],
+            state["episodes"],
+            state["wandb_id"],
+        )
+        self.sac_loss.load_state_dict(state["sac_loss"])
+        self.sac_optim.load_state_dict(state["sac_optim"])
+        self.sac_rb.load_state_dict(state["replay_buffer"])
+        if self.sors:
+            self.pairs.load_state_dict(state["pair_sampler"])
+            self.pairs.drop_open_episodes()  # the envs restart: their unfinished episodes never end
+            self.reward_net.load_state_dict(state["reward_net"])
+            self.reward_optim.load_state_dict(state["reward_optim"])
+        set_rng_state(state["rng"])
+        self.env.set_seed(self.cfg.seed + self.env_steps)
+
+    def save(self) -> Path:
+        return save_checkpoint(self.run_dir / "checkpoints", self.env_steps, self.state_dict())
+
+
+def truncate_logs(scalars_dir: Path, step: int) -> None:
+    """Drops CSV rows logged after ``step`` (by a run killed after its last checkpoint)."""
+    for path in Path(scalars_dir).rglob("*.csv"):
+        rows = path.read_text().splitlines()
+        kept = [row for row in rows if row and int(row.split(",", 1)[0]) <= step]
+        if len(kept) != len(rows):
+            tmp = path.with_suffix(".csv.tmp")
+            tmp.write_text("".join(row + "\n" for row in kept))
+            tmp.replace(path)
