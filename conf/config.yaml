@@ -8,10 +8,10 @@ defaults:
 
 hydra:
   run:
-    dir: outputs/${env.name}/${algo}/seed${seed}_${now:%Y-%m-%d_%H-%M-%S}
+    dir: outputs/${sors_run_name:/}_${now:%Y-%m-%d_%H-%M-%S}
   sweep:
     dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${env.name}_${algo}_seed${seed}
+    subdir: ${sors_run_name:_}
   job:
     chdir: false
   launcher:

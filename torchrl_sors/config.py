@@ -85,6 +85,7 @@ class RewardConfig:
     kendall_episodes: int = 50  # recent episodes of the Kendall-tau diagnostic
 
     def __post_init__(self):
+        self.arch = None if self.arch is None else Preset(self.arch)
         _positive(self, "num_members", "update_every", "steps_per_update", "num_pairs", "lr", "kendall_episodes")
         _positive(self, "weight_decay", allow_zero=True)
         if self.discount is not None and not 0 < self.discount <= 1:
@@ -125,6 +126,7 @@ class TrainConfig:
     logger: LoggerConfig = field(default_factory=LoggerConfig)
 
     def __post_init__(self):
+        self.algo, self.preset = Algo(self.algo), Preset(self.preset)
         _positive(self, "total_steps", "eval_interval", "eval_episodes", "checkpoint_interval", "num_threads")
         _positive(self, "buffer_size")
         _positive(self, "warmup_steps", allow_zero=True)
@@ -134,7 +136,8 @@ class TrainConfig:
             raise ValueError(f"config: device={self.device!r}; expected cpu or cuda[:N].")
         if self.env is not MISSING and self.sac.update_every % self.env.num_envs:
             raise ValueError(
-                f"config: sac.update_every={self.sac.update_every} must be a multiple of env.num_envs={self.env.num_envs}."
+                f"config: sac.update_every={self.sac.update_every} must be a multiple of "
+                f"env.num_envs={self.env.num_envs}."
             )
 
 

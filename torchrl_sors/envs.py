@@ -27,7 +27,12 @@ def make_env(cfg: EnvConfig, *, seed: int, num_envs: int | None = None, device: 
     """
     num_envs = cfg.num_envs if num_envs is None else num_envs
     make = functools.partial(_single_env, cfg.id, cfg.max_episode_steps, device)
-    base = make() if num_envs == 1 else ParallelEnv(num_envs, EnvCreator(make), mp_start_method="spawn")
-    env = TransformedEnv(base, Compose(DelayedReward(cfg.delay), RewardSum()))
+    if num_envs == 1:
+        env = make().append_transform(Compose(DelayedReward(cfg.delay), RewardSum()))
+    else:
+        env = TransformedEnv(
+            ParallelEnv(num_envs, EnvCreator(make), mp_start_method="spawn"),
+            Compose(DelayedReward(cfg.delay), RewardSum()),
+        )
     env.set_seed(seed)
     return env

@@ -28,6 +28,15 @@ ENV_CHOICES = sorted(p.stem for p in (Path(CONF_DIR) / "env").glob("*.yaml"))
 register_configs()
 
 
+def _run_name(sep: str, *, _root_) -> str:
+    """``hopper{sep}sors{sep}seed0``, for Hydra's run and sweep directories (a resume has no env)."""
+    env = "resumed" if OmegaConf.is_missing(_root_, "env") else _root_.env.name
+    return sep.join([env, _root_.algo.value, f"seed{_root_.seed}"])
+
+
+OmegaConf.register_new_resolver("sors_run_name", _run_name)
+
+
 def _fail(message: str, code: int = 2) -> None:
     print(f"torchrl_sors.train: error: {message}", file=sys.stderr)
     sys.exit(code)

@@ -1,0 +1,145 @@
+"""The trainer as a user runs it: `python -m torchrl_sors.train ...` in a subprocess."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).parents[1]
+SMOKE = ["+env=hopper", "+experiment=smoke"]
+
+
+def train(*args, cwd, check=True, timeout=300):
+    result = subprocess.run(
+        [sys.executable, "-m", "torchrl_sors.train", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**os.environ, "WANDB_SILENT": "true"},
+    )
+    if check and result.returncode != 0:
+        raise AssertionError(f"exit {result.returncode}\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}")
+    return result
+
+
+def scalars(run_dir: Path, name: str) -> list[tuple[int, float]]:
+    rows = (run_dir / "logs" / "scalars" / f"{name}.csv").read_text().split()
+    return [(int(s), float(v)) for s, v in (row.split(",") for row in rows)]
+
+
+def test_smoke_run_updates_reward_and_sac_and_writes_logs_and_checkpoint(tmp_path):
+    run_dir = tmp_path / "run"
+    out = train(*SMOKE, f"hydra.run.dir={run_dir}", cwd=tmp_path)
+    assert "done: 1500 env steps" in out.stdout
+    assert scalars(run_dir, "counters/reward_updates")[-1][1] >= 1
+    assert scalars(run_dir, "counters/sac_updates")[-1][1] >= 1
+    steps = [s for s, _ in scalars(run_dir, "eval/true_return")]
+    assert steps == [500, 1000, 1500]
+    for name in ("reward/accuracy", "reward/kendall_tau", "sac/loss_qvalue", "sac/alpha", "train/true_return"):
+        assert scalars(run_dir, name)
+    assert (run_dir / "checkpoints" / "latest").read_text() == "step_000001500"
+    assert (run_dir / "config.yaml").is_file()
+    assert list((run_dir / "wandb").glob("offline-run-*"))  # wandb offline by default
+
+
+def test_sigkill_then_resume_continues_to_the_end_with_one_log(tmp_path):
+    run_dir = tmp_path / "run"
+    args = [*SMOKE, "total_steps=3000", "logger.wandb=disabled", f"hydra.run.dir={run_dir}"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "torchrl_sors.train", *args],
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    latest = run_dir / "checkpoints" / "latest"
+    deadline = time.time() + 240
+    while not latest.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(1.5)  # let it log past the checkpoint, so that resume must drop those rows
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    killed_at = int(latest.read_text().split("_")[1])
+    assert 500 <= killed_at < 3000, "the run was killed after its first checkpoint and before its end"
+
+    out = train(f"resume={run_dir}", cwd=tmp_path)
+    assert "done: 3000 env steps" in out.stdout
+    assert [s for s, _ in scalars(run_dir, "eval/true_return")] == [500, 1000, 1500, 2000, 2500, 3000]
+    updates = scalars(run_dir, "counters/sac_updates")
+    assert [s for s, _ in updates] == list(range(250, 3001, 250))  # one row per step, no duplicates
+    assert all(b[1] > a[1] for a, b in zip(updates, updates[1:]) if a[0] >= 500)
+
+
+def test_sigterm_checkpoints_and_exits_then_resumes(tmp_path):
+    run_dir = tmp_path / "run"
+    args = [*SMOKE, "total_steps=2500", "checkpoint_interval=100000", "logger.wandb=disabled"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "torchrl_sors.train", *args, f"hydra.run.dir={run_dir}"],
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
+    eval_csv = run_dir / "logs" / "scalars" / "eval" / "true_return.csv"
+    deadline = time.time() + 240
+    while not eval_csv.exists() and time.time() < deadline:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    stdout, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGTERM, stdout
+    assert "resume with resume=" in stdout
+    assert (run_dir / "checkpoints" / "latest").exists()
+    assert "done: 2500 env steps" in train(f"resume={run_dir}", cwd=tmp_path).stdout
+
+
+def test_corrupt_or_foreign_checkpoint_gives_a_clear_error(tmp_path):
+    run_dir = tmp_path / "run"
+    train(*SMOKE, "total_steps=500", "logger.wandb=disabled", f"hydra.run.dir={run_dir}", cwd=tmp_path)
+    state = run_dir / "checkpoints" / "step_000000500" / "state.pt"
+    data = state.read_bytes()
+    state.write_bytes(data[: len(data) // 2])
+    out = train(f"resume={run_dir}", cwd=tmp_path, check=False)
+    assert out.returncode != 0 and "corrupt or truncated" in out.stderr
+
+    # a pickled object where tensors are expected is refused, not executed
+    torch.save({"env_steps": 500, "payload": Path("/")}, state)
+    out = train(f"resume={run_dir}", cwd=tmp_path, check=False)
+    assert out.returncode != 0 and "corrupt or truncated" in out.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        ([], "choose an env with +env=NAME; choices: ant, halfcheetah, hopper, humanoid, swimmer, walker2d"),
+        (["+env=pong"], "env/pong"),
+        (["+env=hopper", "total_steps=-5"], "total_steps=-5"),
+        (["+env=hopper", "sac.batch_size=0"], "batch_size=0"),
+        (["+env=hopper", "algo=ppo"], "algo"),
+        (["+env=hopper", "total_steps=many"], "total_steps"),
+    ],
+)
+def test_config_errors_name_the_problem(tmp_path, args, message):
+    out = train(*args, cwd=tmp_path, check=False)
+    assert out.returncode != 0
+    assert message in out.stderr + out.stdout
+
+
+def test_joblib_multirun_and_plot(tmp_path):
+    sweep = tmp_path / "sweep"
+    train("-m", "seed=0,1", *SMOKE, "logger.wandb=disabled", f"hydra.sweep.dir={sweep}", cwd=tmp_path, timeout=400)
+    runs = sorted(p.name for p in sweep.iterdir() if (p / "checkpoints" / "latest").exists())
+    assert runs == ["hopper_sors_seed0", "hopper_sors_seed1"]
+    out = subprocess.run(
+        [sys.executable, "-m", "torchrl_sors.plot", str(sweep), "--out", str(tmp_path / "fig.png")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "fig.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "n=2" in (tmp_path / "fig.md").read_text()

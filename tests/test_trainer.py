@@ -1,0 +1,64 @@
+"""The Trainer in-process: failure handling and the schedule's bookkeeping."""
+
+import pytest
+import torch
+
+from torchrl_sors.checkpoint import latest_checkpoint
+from torchrl_sors.config import Algo, EnvConfig, LoggerConfig, RewardConfig, SACConfig, TrainConfig, apply_preset
+from torchrl_sors.trainer import NonFiniteError, Trainer
+
+
+def tiny_config(**overrides):
+    overrides.setdefault("env", EnvConfig(name="hopper", id="Hopper-v5", max_episode_steps=200))
+    cfg = TrainConfig(
+        total_steps=1000,
+        warmup_steps=500,
+        eval_interval=500,
+        eval_episodes=1,
+        checkpoint_interval=500,
+        reward=RewardConfig(update_every=500, steps_per_update=3, num_pairs=4),
+        sac=SACConfig(updates_per_round=2),
+        logger=LoggerConfig(wandb="disabled", progress=False),
+        **overrides,
+    )
+    return apply_preset(cfg)
+
+
+def test_non_finite_reward_stops_the_run_naming_quantity_and_step(tmp_path):
+    trainer = Trainer(tiny_config(), tmp_path)
+    with torch.no_grad():
+        trainer.reward_net.head[0, 0] = float("nan")
+    with pytest.raises(NonFiniteError, match=r"env step 500: .*non-finite"):
+        trainer.train()
+    assert latest_checkpoint(tmp_path / "checkpoints") is None  # nothing written after the failure
+
+
+@pytest.mark.parametrize("algo", [Algo.sac, Algo.sac_dense])
+def test_baselines_train_on_their_reward_without_a_reward_model(tmp_path, algo):
+    trainer = Trainer(tiny_config(algo=algo), tmp_path)
+    assert not hasattr(trainer, "reward_net")
+    expected = {Algo.sac: ("next", "reward"), Algo.sac_dense: ("next", "dense_reward")}[algo]
+    assert expected in trainer.sac_loss.in_keys
+    trainer.train()
+    assert trainer.sac_updates == 2 * (1000 - 500) // 50 + 2  # a round every 50 steps from step 500
+    assert trainer.reward_updates == 0
+
+
+def test_sors_schedule_counts(tmp_path):
+    trainer = Trainer(tiny_config(), tmp_path)
+    trainer.train()
+    assert trainer.reward_updates == 3 * 2  # at steps 500 and 1000
+    assert trainer.sac_updates == 2 * 11  # from the first reward update on
+    assert trainer.env_steps == 1000
+
+
+def test_presets_fill_the_differences_between_paper_and_released_code():
+    released, paper = tiny_config(), tiny_config(preset="paper")
+    assert released.sac.hidden_sizes == [256, 256] and paper.sac.hidden_sizes == [256, 256, 256]
+    assert released.sac.qvalue_lr == 1e-3 and paper.sac.qvalue_lr == 3e-4
+    assert released.reward.arch.value == "released" and paper.reward.arch.value == "paper"
+    assert released.reward.per_member_pairs and not paper.reward.per_member_pairs
+    assert released.warmup_policy == "policy" and paper.warmup_policy == "random"
+    assert released.reward.discount == 1.0 and paper.reward.discount == 0.99
+    with pytest.raises(ValueError, match="num_envs=3"):
+        tiny_config(env=EnvConfig(name="h", id="Hopper-v5", num_envs=3))
