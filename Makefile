@@ -19,7 +19,8 @@ setup: .venv/.installed
 example: setup
 	$(PY) examples/sors_hopper.py
 
-train: example
+train: setup
+	$(PY) -m torchrl_sors.train +env=$(ENV) $(ARGS)
 
 test: setup
 	$(PY) -m pytest

@@ -40,7 +40,7 @@ def test_smoke_run_updates_reward_and_sac_and_writes_logs_and_checkpoint(tmp_pat
     assert scalars(run_dir, "counters/reward_updates")[-1][1] >= 1
     assert scalars(run_dir, "counters/sac_updates")[-1][1] >= 1
     steps = [s for s, _ in scalars(run_dir, "eval/true_return")]
-    assert steps == [500, 1000, 1500]
+    assert steps == [0, 500, 1000, 1500]
     for name in ("reward/accuracy", "reward/kendall_tau", "sac/loss_qvalue", "sac/alpha", "train/true_return"):
         assert scalars(run_dir, name)
     assert (run_dir / "checkpoints" / "latest").read_text() == "step_000001500"
@@ -69,7 +69,7 @@ def test_sigkill_then_resume_continues_to_the_end_with_one_log(tmp_path):
 
     out = train(f"resume={run_dir}", cwd=tmp_path)
     assert "done: 3000 env steps" in out.stdout
-    assert [s for s, _ in scalars(run_dir, "eval/true_return")] == [500, 1000, 1500, 2000, 2500, 3000]
+    assert [s for s, _ in scalars(run_dir, "eval/true_return")] == [0, 500, 1000, 1500, 2000, 2500, 3000]
     updates = scalars(run_dir, "counters/sac_updates")
     assert [s for s, _ in updates] == list(range(250, 3001, 250))  # one row per step, no duplicates
     assert all(b[1] > a[1] for a, b in zip(updates, updates[1:]) if a[0] >= 500)
@@ -85,7 +85,7 @@ def test_sigterm_checkpoints_and_exits_then_resumes(tmp_path):
         stderr=subprocess.DEVNULL,
         text=True,
     )
-    eval_csv = run_dir / "logs" / "scalars" / "eval" / "true_return.csv"
+    eval_csv = run_dir / "logs" / "scalars" / "counters" / "sac_updates.csv"  # past warm-up
     deadline = time.time() + 240
     while not eval_csv.exists() and time.time() < deadline:
         time.sleep(0.2)

@@ -62,3 +62,23 @@ def test_presets_fill_the_differences_between_paper_and_released_code():
     assert released.reward.discount == 1.0 and paper.reward.discount == 0.99
     with pytest.raises(ValueError, match="num_envs=3"):
         tiny_config(env=EnvConfig(name="h", id="Hopper-v5", num_envs=3))
+
+
+def test_parallel_envs_keep_the_episode_bookkeeping_right(tmp_path):
+    cfg = tiny_config(env=EnvConfig(name="hopper", id="Hopper-v5", max_episode_steps=60, num_envs=2))
+    trainer = Trainer(cfg, tmp_path)
+    trainer.train()
+    data = trainer.storage[: len(trainer.storage)]
+    traj = data["collector", "traj_ids"]
+    whole = 0
+    for t in traj.unique().tolist():
+        steps = data["step_count"][traj == t].reshape(-1)
+        whole += bool(
+            steps[0] == 0 and (steps == torch.arange(len(steps))).all() and data["next", "done"][traj == t].any()
+        )
+    assert trainer.pairs.num_episodes == whole > 10
+    sample = trainer.pair_rb.sample()
+    for e in range(int(sample["episode_id"].max()) + 1):
+        episode = sample[sample["episode_id"] == e]
+        assert (episode["step_count"].reshape(-1) == torch.arange(episode.numel())).all()
+        assert episode["next", "done"][-1].all()

@@ -88,6 +88,9 @@ class PreferenceLoss(LossModule):
         num_episodes (int, optional): the number of episodes of every sample, if fixed; avoids a
             device sync and keeps the loss compilable. Read from ``episode_id`` otherwise.
         reduction ("mean" | "sum" | "none"): reduction over pairs and members. Defaults to "mean".
+        precision ("fp32" | "bf16"): precision of the reward net's matrix products. "bf16" runs
+            them under ``torch.autocast`` (bf16 matrix units where the CPU has them); returns and
+            the loss are always summed in fp32. Defaults to "fp32".
         check_finite (bool): raise ``FloatingPointError`` on a non-finite loss. Defaults to True.
 
     Examples:
@@ -140,6 +143,7 @@ class PreferenceLoss(LossModule):
         discount: float = 1.0,
         num_episodes: int | None = None,
         reduction: Literal["mean", "sum", "none"] = "mean",
+        precision: Literal["fp32", "bf16"] = "fp32",
         check_finite: bool = True,
     ):
         super().__init__()
@@ -147,6 +151,8 @@ class PreferenceLoss(LossModule):
             raise ValueError(f"PreferenceLoss: discount={discount!r} must be in (0, 1].")
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"PreferenceLoss: reduction={reduction!r}; expected 'mean', 'sum' or 'none'.")
+        if precision not in ("fp32", "bf16"):
+            raise ValueError(f"PreferenceLoss: precision={precision!r}; expected 'fp32' or 'bf16'.")
         if num_episodes is not None and (num_episodes < 2 or num_episodes % 2):
             raise ValueError(f"PreferenceLoss: num_episodes={num_episodes!r} must be a positive even number.")
         # A plain submodule (no functional copy): its parameters are the ones RewardRelabel reads.
@@ -154,6 +160,7 @@ class PreferenceLoss(LossModule):
         self.discount = discount
         self.num_episodes = num_episodes
         self.reduction = reduction
+        self.precision = precision
         self.check_finite = check_finite
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -168,11 +175,17 @@ class PreferenceLoss(LossModule):
     def out_keys(self):
         return ["loss_preference", "accuracy", "return_gap"]
 
+    def _member_rewards(self, x: torch.Tensor) -> torch.Tensor:
+        if self.precision == "fp32":
+            return self.reward_network.member_rewards(x)
+        with torch.autocast(x.device.type, dtype=torch.bfloat16):
+            return self.reward_network.member_rewards(x).float()
+
     def _step_rewards(self, x: torch.Tensor, member: torch.Tensor | None) -> torch.Tensor:
         """``[K, T]`` rewards of every member on every step, or ``[T]`` each step's own member's."""
         net = self.reward_network
         if member is None:
-            return net.member_rewards(x)
+            return self._member_rewards(x)
         # Each member runs only on its own steps: gather them into a [K, T_max] block (padding only
         # the members' totals to the longest one, never the episodes), run, scatter back.
         num_members = net.num_members
@@ -188,7 +201,7 @@ class PreferenceLoss(LossModule):
         pos = torch.arange(member.numel(), device=member.device) - starts[m_sorted]
         padded = x.new_zeros(num_members, int(counts.max()), x.shape[-1])
         padded[m_sorted, pos] = x[order]
-        own = net.member_rewards(padded)[m_sorted, pos]
+        own = self._member_rewards(padded)[m_sorted, pos]
         return torch.empty_like(own).index_copy_(0, order, own)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

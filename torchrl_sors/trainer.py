@@ -111,6 +111,8 @@ class Trainer:
             exploration_type=ExplorationType.RANDOM,
         )
         bar = tqdm(total=cfg.total_steps, initial=self.env_steps, unit="step", disable=not cfg.logger.progress)
+        if self.env_steps == 0:
+            self._evaluate()  # the untrained policy: where every curve starts
         try:
             for batch in collector:
                 before, self.env_steps = self.env_steps, self.env_steps + batch.numel()

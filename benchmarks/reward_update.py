@@ -1,0 +1,70 @@
+"""Milliseconds per reward SGD step at the paper's size: 10 pairs x 2 episodes x 1000 steps x 4 members.
+
+    python benchmarks/reward_update.py [--threads 1] [--repeats 10] [--in-features 23]
+
+Each member gets its own 10 pairs (the released code), so one step runs every member over 20,000
+steps: 80,000 (s, a) rows through the ensemble, forward and backward, then AdamW. Prints one line per
+(preset, precision). `in_features` defaults to HalfCheetah-v5's 17 + 6.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+from tensordict import TensorDict
+
+from torchrl_sors import PreferenceLoss, RewardEnsemble
+
+
+def make_sample(in_features: int, *, num_pairs=10, members=4, length=1000) -> TensorDict:
+    episodes = 2 * num_pairs * members
+    episode_id = torch.arange(episodes).repeat_interleave(length)
+    label = torch.randint(0, 2, (episodes // 2,)).float()
+    return TensorDict(
+        observation=torch.randn(episodes * length, in_features - 6),
+        action=torch.randn(episodes * length, 6),
+        episode_id=episode_id,
+        pair_label=label[episode_id // 2],
+        member_id=episode_id // (2 * num_pairs),
+        batch_size=[episodes * length],
+    )
+
+
+def time_step(loss_fn, optim, sample, repeats: int) -> float:
+    def step():
+        out = loss_fn(sample)
+        optim.zero_grad()
+        out["loss_preference"].backward()
+        optim.step()
+
+    for _ in range(2):  # warm-up
+        step()
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        step()
+    return (time.perf_counter() - t0) / repeats * 1000
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--in-features", type=int, default=23)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    sample = make_sample(args.in_features)
+    print(f"threads={args.threads} rows={sample.numel()} (4 members x 20 episodes x 1000 steps)")
+    for preset in ("released", "paper"):
+        for precision in ("fp32", "bf16"):
+            net = RewardEnsemble(args.in_features, preset=preset)
+            loss_fn = PreferenceLoss(net, precision=precision)
+            optim = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-5)
+            ms = time_step(loss_fn, optim, sample, args.repeats)
+            print(f"preset={preset:8s} precision={precision}: {ms:7.1f} ms per reward SGD step")
+
+
+if __name__ == "__main__":
+    main()
