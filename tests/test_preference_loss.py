@@ -117,7 +117,8 @@ def _pair_buffer(frames, seed, *, num_pairs, num_members=None):
     return sampler, pair_rb
 
 
-def test_learns_to_rank_held_out_hopper_episodes():
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_learns_to_rank_held_out_hopper_episodes(precision):
     """A few hundred SGD steps on random-policy Hopper pairs order held-out episodes >= 80 %."""
     torch.manual_seed(0)
     train_sampler, train_rb = _pair_buffer(6000, 0, num_pairs=10, num_members=4)
@@ -127,7 +128,7 @@ def test_learns_to_rank_held_out_hopper_episodes():
 
     obs_dim = GymEnv("Hopper-v5").observation_spec["observation"].shape[-1]
     net = RewardEnsemble(obs_dim + 3)
-    loss_fn = PreferenceLoss(net)
+    loss_fn = PreferenceLoss(net, precision=precision)
     optim = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-5)
     evaluate = PreferenceLoss(net)
     with torch.no_grad():
@@ -139,5 +140,18 @@ def test_learns_to_rank_held_out_hopper_episodes():
         optim.step()
     with torch.no_grad():
         after = evaluate(test_rb.sample())["accuracy"].item()
-    print(f"held-out pair accuracy: {before:.3f} before, {after:.3f} after 300 SGD steps")
+    print(f"{precision}: held-out pair accuracy {before:.3f} before, {after:.3f} after 300 SGD steps")
     assert after >= 0.8, (before, after)
+
+
+def test_bf16_matches_fp32_within_tolerance():
+    torch.manual_seed(0)
+    net = RewardEnsemble(5, num_members=3)
+    member_id = torch.tensor([0, 0, 0, 0, 0, 1, 1, 1, 2, 2, 2])
+    for td in (tiny_batch(), tiny_batch(member_id)):
+        ref = PreferenceLoss(net)(td)
+        got = PreferenceLoss(net, precision="bf16")(td)
+        assert got["loss_preference"].dtype == torch.float32
+        torch.testing.assert_close(got["loss_preference"], ref["loss_preference"], rtol=2e-2, atol=2e-2)
+    with pytest.raises(ValueError, match="precision"):
+        PreferenceLoss(net, precision="fp16")

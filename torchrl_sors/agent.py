@@ -9,6 +9,7 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from torchrl_sors.config import SACConfig
+from torchrl_sors.fused_sac import FusedSACLoss
 
 __all__ = ["make_sac"]
 
@@ -16,9 +17,11 @@ __all__ = ["make_sac"]
 def make_sac(env: EnvBase, cfg: SACConfig, *, reward_key: str, device: str = "cpu"):
     """SAC for ``env``'s specs: 2 Q-nets, auto-tuned entropy (target -|A|), Adam, Polyak targets.
 
-    Returns ``(actor, loss, optimizer, target_updater)``. ``loss`` reads its reward from
-    ``("next", reward_key)``; the optimiser has one parameter group per part so that the actor,
-    the Q-functions and the temperature each get their own learning rate.
+    Returns ``(actor, loss, update_loss, optimizer, target_updater)``. ``loss`` is TorchRL's
+    ``SACLoss`` reading its reward from ``("next", reward_key)``; ``update_loss`` computes the losses
+    for the updates: ``loss`` itself (``cfg.impl="torchrl"``) or a :class:`FusedSACLoss` on its
+    parameters (``"fused"``). The optimiser has one parameter group per part so that the actor, the
+    Q-functions and the temperature each get their own learning rate.
     """
     action_spec = env.action_spec_unbatched.to(device)
     n_act = action_spec.shape[-1]
@@ -46,11 +49,15 @@ def make_sac(env: EnvBase, cfg: SACConfig, *, reward_key: str, device: str = "cp
     )
     loss.set_keys(reward=reward_key)
     loss.make_value_estimator(gamma=cfg.gamma)
+    update_loss = loss
+    if cfg.impl == "fused":
+        update_loss = FusedSACLoss(loss, actor_net, reward_key=reward_key, gamma=cfg.gamma, action_spec=action_spec)
     optimizer = torch.optim.Adam(
         [
             {"params": list(loss.actor_network_params.flatten_keys().values()), "lr": cfg.actor_lr},
             {"params": list(loss.qvalue_network_params.flatten_keys().values()), "lr": cfg.qvalue_lr},
             {"params": [loss.log_alpha], "lr": cfg.alpha_lr},
-        ]
+        ],
+        fused=True,
     )
-    return actor, loss, optimizer, SoftUpdate(loss, eps=cfg.polyak)
+    return actor, loss, update_loss, optimizer, SoftUpdate(loss, eps=cfg.polyak)

@@ -63,8 +63,11 @@ class SACConfig:
     gamma: float = 0.99
     polyak: float = 0.995
     alpha_init: float = 0.2
+    impl: str = "fused"  # fused: FusedSACLoss on SACLoss's parameters (same losses, ~1.8x faster); torchrl: SACLoss
 
     def __post_init__(self):
+        if self.impl not in ("fused", "torchrl"):
+            raise ValueError(f"config: sac.impl={self.impl!r}; expected fused or torchrl.")
         _positive(self, "batch_size", "update_every", "updates_per_round", "actor_lr", "qvalue_lr", "alpha_lr")
         _positive(self, "alpha_init")
         if not 0 < self.gamma <= 1 or not 0 <= self.polyak < 1:
@@ -83,8 +86,11 @@ class RewardConfig:
     weight_decay: float = 1e-5
     discount: float | None = None  # of the predicted return; None: from the preset (released 1, paper sac.gamma)
     kendall_episodes: int = 50  # recent episodes of the Kendall-tau diagnostic
+    precision: str = "fp32"  # fp32 | bf16 (matrix products of the reward net under autocast)
 
     def __post_init__(self):
+        if self.precision not in ("fp32", "bf16"):
+            raise ValueError(f"config: reward.precision={self.precision!r}; expected fp32 or bf16.")
         self.arch = None if self.arch is None else Preset(self.arch)
         _positive(self, "num_members", "update_every", "steps_per_update", "num_pairs", "lr", "kendall_episodes")
         _positive(self, "weight_decay", allow_zero=True)

@@ -65,7 +65,7 @@ class Trainer:
         device = cfg.device
         self.env = make_env(cfg.env, seed=cfg.seed, device=device)
         self.eval_env = make_env(cfg.env, seed=cfg.seed + 1_000_003, num_envs=1, device=device)
-        self.actor, self.sac_loss, self.sac_optim, self.target_update = make_sac(
+        self.actor, self.sac_loss, self.update_loss, self.sac_optim, self.target_update = make_sac(
             self.env, cfg.sac, reward_key=REWARD_KEY[cfg.algo], device=device
         )
         # One storage for SAC transitions and SORS episodes: every step is held once.
@@ -81,7 +81,7 @@ class Trainer:
                 device
             )
             self.sac_rb.append_transform(RewardRelabel(self.reward_net))  # fresh r_theta on every batch
-            self.pref_loss = PreferenceLoss(self.reward_net, discount=rc.discount)
+            self.pref_loss = PreferenceLoss(self.reward_net, discount=rc.discount, precision=rc.precision)
             decay = [p for n, p in self.reward_net.named_parameters() if not n.endswith("bias")]
             no_decay = [p for n, p in self.reward_net.named_parameters() if n.endswith("bias")]
             self.reward_optim = torch.optim.AdamW(
@@ -194,7 +194,7 @@ class Trainer:
         for _ in range(self.cfg.sac.updates_per_round):
             with timeit("sac_sample"):
                 batch = self.sac_rb.sample()
-            out = self.sac_loss(batch)
+            out = self.update_loss(batch)
             loss = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"non-finite SAC loss { ({k: out[k].item() for k in names[:3]}) }")

@@ -1,0 +1,108 @@
+"""A lean re-computation of TorchRL's ``SACLoss`` on plain tensors (``sac.impl=fused``)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.objectives import SACLoss
+
+__all__ = ["FusedSACLoss"]
+
+_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+
+
+def _stacked_layers(params) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """``[(weight [N, out, in], bias [N, out]), ...]`` of a stacked MLP's parameters, in layer order."""
+    flat = params.flatten_keys()
+    names = sorted({k.rsplit(".", 1)[0] for k in flat.keys()}, key=lambda k: int(k.rsplit(".", 1)[1]))
+    return [(flat[f"{name}.weight"], flat[f"{name}.bias"]) for name in names]
+
+
+def _q_values(layers, x: torch.Tensor) -> torch.Tensor:
+    """All Q-nets at once: ``x`` ``[B, in]`` -> ``[N, B]``; ReLU between layers (the agent's MLP)."""
+    h = x.expand(layers[0][0].shape[0], *x.shape)
+    for i, (weight, bias) in enumerate(layers):
+        h = torch.baddbmm(bias.unsqueeze(1), h, weight.transpose(1, 2))
+        if i < len(layers) - 1:
+            h = torch.relu(h)
+    return h.squeeze(-1)
+
+
+class FusedSACLoss:
+    """The same three SAC losses as a TorchRL ``SACLoss`` (v2, TD(0), l2), on its own parameters.
+
+    Why it exists: at batch 100 with 2x256 networks, ``SACLoss`` spends most of an update in
+    TensorDict and vmap bookkeeping rather than in the matrix products (about 9 ms against a
+    compute floor near 2 ms on one core here; ``torch.compile`` gained little). This class reads
+    the stored tensors once and runs the actor, both Q-nets (one batched matmul chain) and the
+    target Q-nets directly. It uses the ``SACLoss``'s own parameters, target parameters and
+    temperature, so optimisers, ``SoftUpdate`` and checkpoints are unchanged, and it draws its
+    noise in the same order as ``SACLoss`` (next-state actions, then current actions), so with the
+    same RNG state both compute the same losses (tested to float tolerance).
+
+    Supported: the agent of :func:`torchrl_sors.agent.make_sac` (MLP -> NormalParamExtractor ->
+    TanhNormal, MLP Q-nets with ReLU on ``[observation, action]``).
+    """
+
+    def __init__(self, loss: SACLoss, actor_net: nn.Module, *, reward_key: str, gamma: float, action_spec):
+        if loss.loss_function != "l2":
+            raise ValueError(f"FusedSACLoss supports loss_function='l2', got {loss.loss_function!r}.")
+        self.loss, self.actor_net = loss, actor_net
+        self.reward_key, self.gamma = reward_key, gamma
+        self.q_layers = _stacked_layers(loss.qvalue_network_params)
+        self.target_layers = _stacked_layers(loss.target_qvalue_network_params)
+        low, high = action_spec.space.low, action_spec.space.high
+        self.affine = not (bool((low == -1).all()) and bool((high == 1).all()))
+        self.centre, self.half_range = (high + low) / 2, (high - low) / 2
+        self.log_half_range = torch.log(self.half_range).sum()
+
+    def _sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reparameterised TanhNormal sample and its log-probability (TorchRL's formulas)."""
+        loc, scale = self.actor_net(obs)
+        eps = torch.normal(torch.zeros_like(loc), torch.ones_like(loc))
+        u = loc + eps * scale
+        log_prob = (-0.5 * eps.square() - scale.log() - _HALF_LOG_2PI).sum(-1)
+        log_prob = log_prob - (2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))).sum(-1)
+        action = torch.tanh(u)
+        if self.affine:
+            action = self.centre + self.half_range * action
+            log_prob = log_prob - self.log_half_range
+        return action, log_prob
+
+    def __call__(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+        nxt = batch.get("next")
+        reward = nxt.get(self.reward_key).reshape(-1)
+        not_terminated = (~nxt.get("terminated")).reshape(-1).to(reward.dtype)
+        return self.losses(
+            batch.get("observation"), batch.get("action"), nxt.get("observation"), reward, not_terminated
+        )
+
+    def losses(self, obs, action, next_obs, reward, not_terminated) -> dict[str, torch.Tensor]:
+        """The losses from plain tensors (a pure function of them and the parameters: compilable)."""
+        alpha = self.loss.log_alpha.detach().exp()
+
+        with torch.no_grad():  # target: r + gamma * (1 - terminated) * min_j (Q'_j(s', a') - alpha log pi)
+            next_action, next_log_prob = self._sample(next_obs)
+            next_q = _q_values(self.target_layers, torch.cat([next_obs, next_action], -1))
+            next_value = (next_q - alpha * next_log_prob).min(0).values
+            target = reward + self.gamma * not_terminated * next_value
+        q = _q_values(self.q_layers, torch.cat([obs, action], -1))
+        loss_qvalue = (q - target).square().sum(0).mean()
+
+        new_action, log_prob = self._sample(obs)
+        detached = [(w.detach(), b.detach()) for w, b in self.q_layers]
+        min_q = _q_values(detached, torch.cat([obs, new_action], -1)).min(0).values
+        loss_actor = (alpha * log_prob - min_q).mean()
+        log_prob = log_prob.detach()
+        loss_alpha = (-self.loss.log_alpha * (log_prob + self.loss.target_entropy)).mean()
+        return {
+            "loss_actor": loss_actor,
+            "loss_qvalue": loss_qvalue,
+            "loss_alpha": loss_alpha,
+            "alpha": alpha,
+            "entropy": -log_prob.mean(),
+        }
