@@ -18,7 +18,7 @@ _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 def _stacked_layers(params) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """``[(weight [N, out, in], bias [N, out]), ...]`` of a stacked MLP's parameters, in layer order."""
     flat = params.flatten_keys()
-    names = sorted({k.rsplit(".", 1)[0] for k in flat.keys()}, key=lambda k: int(k.rsplit(".", 1)[1]))
+    names = sorted({k.rsplit(".", 1)[0] for k in flat.keys()}, key=lambda k: int(k.rsplit(".", 1)[1]))  # noqa: SIM118
     return [(flat[f"{name}.weight"], flat[f"{name}.bias"]) for name in names]
 
 

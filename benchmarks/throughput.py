@@ -1,0 +1,88 @@
+"""Env steps per second of the full training loop at the paper's schedule, with the time split.
+
+    python benchmarks/throughput.py --env Hopper-v5 --algo sors --threads 1 --steps 3000 [key=value ...]
+
+Runs the real trainer (2000 warm-up steps, then 50 SAC updates every 50 steps, 100 reward SGD
+steps every 1000) and, like the Stable-Baselines3 peer (../shared/peers/sb3_sac_throughput.py),
+times the window from 100 steps after warm-up to the end. Evaluation and checkpoints are switched
+off; extra ``key=value`` arguments override the config (e.g. ``sac.impl=torchrl``,
+``reward.precision=bf16``). Prints one line: steps/s and seconds per phase in the window
+("collect" is the rest: env steps, policy inference and the collector).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+
+from omegaconf import OmegaConf
+from torchrl._utils import timeit
+
+from torchrl_sors.config import TrainConfig, apply_preset
+from torchrl_sors.trainer import Trainer
+
+PHASES = ("sac_update", "sac_sample", "reward_update", "replay_extend", "logging")
+
+
+class TimedTrainer(Trainer):
+    """Records the wall clock and the phase totals at the start and the end of the timed window."""
+
+    start_step = 0
+    marks: dict = {}
+
+    def _periodic(self, before: int) -> None:
+        if "start" not in self.marks and self.env_steps >= self.start_step:
+            self.marks["start"] = (time.perf_counter(), self.env_steps, _phases())
+        if self.env_steps >= self.cfg.total_steps:
+            self.marks["end"] = (time.perf_counter(), self.env_steps, _phases())
+        super()._periodic(before)
+
+
+def _phases() -> dict:
+    return {k: v[1] for k, v in timeit._REG.items()}  # total seconds so far, per phase
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="Hopper-v5")
+    parser.add_argument("--algo", default="sors", choices=["sors", "sac", "sac_dense"])
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--steps", type=int, default=3000, help="timed env steps")
+    parser.add_argument("overrides", nargs="*")
+    args = parser.parse_args()
+    warmup = 2000
+    cfg = OmegaConf.merge(
+        OmegaConf.structured(TrainConfig),
+        {
+            "env": {"name": args.env.split("-")[0].lower(), "id": args.env},
+            "algo": args.algo,
+            "num_threads": args.threads,
+            "total_steps": warmup + 100 + args.steps,
+            "eval_interval": 10**9,
+            "eval_episodes": 1,
+            "checkpoint_interval": 10**9,
+            "logger": {"wandb": "disabled", "progress": False, "log_interval": 10**9},
+        },
+        OmegaConf.from_dotlist(args.overrides),
+    )
+    cfg = apply_preset(OmegaConf.to_object(cfg))
+    with tempfile.TemporaryDirectory() as run_dir:
+        trainer = TimedTrainer(cfg, run_dir)
+        trainer.start_step = warmup + 100
+        trainer.train()
+    (t0, s0, p0), (t1, s1, p1) = trainer.marks["start"], trainer.marks["end"]
+    wall = t1 - t0
+    split = {k: p1.get(k, 0.0) - p0.get(k, 0.0) for k in PHASES}
+    split["sac_update"] -= split["sac_sample"]  # sampling is timed inside the SAC update round
+    split["collect"] = wall - sum(split.values())
+    parts = " ".join(f"{k}={v:.1f}s" for k, v in split.items())
+    extra = f" {' '.join(args.overrides)}" if args.overrides else ""
+    print(
+        f"torchrl_sors {args.algo} {args.env} threads={args.threads}{extra}: "
+        f"{(s1 - s0) / wall:.1f} env steps/s over {s1 - s0} steps ({wall:.1f} s; {parts})"
+    )
+
+
+if __name__ == "__main__":
+    main()
