@@ -38,6 +38,19 @@ def collect(num_envs: int, frames: int, *, frames_per_batch: int = 60, seed: int
         collector.shutdown()
 
 
+@pytest.fixture
+def _seed():
+    torch.manual_seed(0)
+
+
+@pytest.fixture(scope="module")
+def hopper():
+    """Hopper-v5 with float32 observations, for spec-reading tests."""
+    env = TransformedEnv(GymEnv("Hopper-v5"), DoubleToFloat())
+    env.set_seed(0)
+    return env
+
+
 @pytest.fixture(scope="session")
 def hopper_batches():
     """About 3000 flat random-policy steps from 3 interleaved envs, as collector batches."""

@@ -242,18 +242,9 @@ def _check_partial_reset(env, delay):
     torch.testing.assert_close(td["delayed_reward_sum"][0, 0], dense[3:, 0].sum(), atol=1e-5, rtol=1e-5)
 
 
-def test_serial_env_rollout_specs_and_partial_reset():
-    env = make_batched_env(SerialEnv, 7)
-    try:
-        check_env_specs(env)
-        _check_batched_rollout(env, 7, 150)
-        _check_partial_reset(env, 7)
-    finally:
-        env.close()
-
-
-def test_parallel_env_rollout_specs_and_partial_reset():
-    env = make_batched_env(ParallelEnv, 7)
+@pytest.mark.parametrize("batched_env", [SerialEnv, ParallelEnv])
+def test_batched_env_rollout_specs_and_partial_reset(batched_env):
+    env = make_batched_env(batched_env, 7)
     try:
         check_env_specs(env)
         _check_batched_rollout(env, 7, 150)

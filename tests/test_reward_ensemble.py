@@ -11,17 +11,7 @@ from torchrl.envs import DoubleToFloat, GymEnv, TransformedEnv
 
 from torchrl_sors import REWARD_PRESETS, RewardEnsemble
 
-
-@pytest.fixture(autouse=True)
-def _seed():
-    torch.manual_seed(0)
-
-
-@pytest.fixture(scope="module")
-def hopper():
-    env = TransformedEnv(GymEnv("Hopper-v5"), DoubleToFloat())
-    env.set_seed(0)
-    return env
+pytestmark = pytest.mark.usefixtures("_seed")
 
 
 def layer_sizes(net: RewardEnsemble) -> list[tuple[int, int]]:

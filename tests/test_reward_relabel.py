@@ -15,17 +15,7 @@ from torchrl.objectives import SACLoss, SoftUpdate
 
 from torchrl_sors import RewardEnsemble, RewardRelabel
 
-
-@pytest.fixture(autouse=True)
-def _seed():
-    torch.manual_seed(0)
-
-
-@pytest.fixture(scope="module")
-def hopper():
-    env = TransformedEnv(GymEnv("Hopper-v5"), DoubleToFloat())
-    env.set_seed(0)
-    return env
+pytestmark = pytest.mark.usefixtures("_seed")
 
 
 @pytest.fixture(scope="module")

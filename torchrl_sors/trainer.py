@@ -23,7 +23,14 @@ from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
 
 from torchrl_sors.agent import make_sac
-from torchrl_sors.checkpoint import latest_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from torchrl_sors.checkpoint import (
+    CheckpointError,
+    latest_checkpoint,
+    load_checkpoint,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
 from torchrl_sors.config import Algo, TrainConfig
 from torchrl_sors.diagnostics import kendall_tau
 from torchrl_sors.envs import make_env
@@ -309,8 +316,6 @@ class Trainer:
         return state
 
     def load_state(self, state: dict) -> None:
-        from torchrl_sors.checkpoint import CheckpointError
-
         if (state.get("algo"), state.get("env_id")) != (self.cfg.algo.value, self.cfg.env.id):
             raise CheckpointError(
                 f"checkpoint is for algo={state.get('algo')} env={state.get('env_id')}, "
