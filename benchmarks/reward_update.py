@@ -52,11 +52,12 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--in-features", type=int, default=23)
+    parser.add_argument("--episode-steps", type=int, default=1000)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    sample = make_sample(args.in_features)
-    print(f"threads={args.threads} rows={sample.numel()} (4 members x 20 episodes x 1000 steps)")
+    sample = make_sample(args.in_features, length=args.episode_steps)
+    print(f"threads={args.threads} rows={sample.numel()} (4 members x 20 episodes x {args.episode_steps} steps)")
     for preset in ("released", "paper"):
         for precision in ("fp32", "bf16"):
             net = RewardEnsemble(args.in_features, preset=preset)

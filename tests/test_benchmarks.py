@@ -1,0 +1,25 @@
+"""The benchmark scripts run (no timing is asserted: speed is reported, not tested)."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+BENCH = Path(__file__).parents[1] / "benchmarks"
+
+
+def run(script, *args):
+    out = subprocess.run([sys.executable, str(BENCH / script), *args], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out.stdout
+
+
+def test_reward_update_benchmark_prints_every_preset_and_precision():
+    lines = [
+        line for line in run("reward_update.py", "--repeats", "1", "--episode-steps", "20").splitlines() if "ms" in line
+    ]
+    assert len(lines) == 4 and {"released", "paper"} <= {line.split()[0].split("=")[1] for line in lines}
+
+
+def test_throughput_benchmark_reports_steps_and_split():
+    out = run("throughput.py", "--algo", "sac", "--steps", "100")
+    assert "env steps/s over 100 steps" in out and "sac_update=" in out and "collect=" in out
