@@ -5,7 +5,9 @@ PIP := $(PY) -m pip
 ENV ?= hopper
 ARGS ?=
 
-.PHONY: setup train test lint format example
+.PHONY: setup train test lint format example reproduce-hopper
+
+HOPPER_100K := benchmarks/results/hopper_100k
 
 setup: .venv/.installed
 
@@ -32,3 +34,11 @@ lint: setup
 format: setup
 	$(PY) -m ruff format .
 	$(PY) -m ruff check --fix .
+
+# The paper's delayed-Hopper comparison at 100k env steps: 3 algos x 3 seeds through the multirun,
+# then the figure and table (about 80 min on a 2-core machine at the current speed).
+reproduce-hopper: setup
+	$(PY) -m torchrl_sors.train -m seed=0,1,2 algo=sors,sac,sac_dense +env=hopper total_steps=100000 \
+		logger.progress=false hydra.sweep.dir=$(HOPPER_100K)/runs
+	$(PY) -m torchrl_sors.plot $(HOPPER_100K)/runs --ema 0.6 --steps 25000,50000,75000,100000 \
+		--out $(HOPPER_100K)/figure.png --table $(HOPPER_100K)/table.md

@@ -10,6 +10,7 @@ updates; with SORS the SAC updates start after the first reward update.
 
 from __future__ import annotations
 
+import time
 import uuid
 from pathlib import Path
 
@@ -96,6 +97,8 @@ class Trainer:
                 lr=rc.lr,
             )
         self.env_steps = self.sac_updates = self.reward_updates = self.episodes = 0
+        self.wall_before = 0.0  # training seconds of earlier sessions of a resumed run
+        self._wall_start = time.perf_counter()
         self.wandb_id = uuid.uuid4().hex[:8]
         self.stop_signal: int | None = None  # set by a signal handler: checkpoint and stop
         self._train_returns: list[tuple[float, float]] = []
@@ -260,7 +263,11 @@ class Trainer:
             }
         )
         metrics.update({f"time/{k}": v for k, v in timeit.todict(percall=False).items()})
+        metrics["time/wall"] = self._wall()
         self._log(metrics)
+
+    def _wall(self) -> float:
+        return self.wall_before + time.perf_counter() - self._wall_start
 
     def _log(self, metrics: dict[str, float]) -> None:
         for logger in self.loggers:
@@ -302,6 +309,7 @@ class Trainer:
             "algo": self.cfg.algo.value,
             "env_id": self.cfg.env.id,
             "wandb_id": self.wandb_id,
+            "wall": self._wall(),
             "sac_loss": self.sac_loss.state_dict(),
             "sac_optim": self.sac_optim.state_dict(),
             "replay_buffer": self.sac_rb.state_dict(),
@@ -327,6 +335,7 @@ class Trainer:
             state["episodes"],
             state["wandb_id"],
         )
+        self.wall_before = state.get("wall", 0.0)
         self.sac_loss.load_state_dict(state["sac_loss"])
         self.sac_optim.load_state_dict(state["sac_optim"])
         self.sac_rb.load_state_dict(state["replay_buffer"])
