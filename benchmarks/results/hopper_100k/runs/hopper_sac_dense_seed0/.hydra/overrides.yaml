@@ -1,0 +1,6 @@
+- seed=0
+- algo=sac_dense
+- +env=hopper
+- total_steps=100000
+- logger.wandb=disabled
+- logger.progress=False

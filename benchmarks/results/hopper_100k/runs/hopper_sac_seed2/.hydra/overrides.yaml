@@ -1,0 +1,6 @@
+- seed=2
+- algo=sac
+- +env=hopper
+- total_steps=100000
+- logger.wandb=disabled
+- logger.progress=False

@@ -1,0 +1,6 @@
+- seed=1
+- algo=sors
+- +env=hopper
+- total_steps=100000
+- logger.wandb=disabled
+- logger.progress=False
