@@ -281,6 +281,12 @@ class TrajectoryPairSampler(Sampler):
         return offsets[episode] + within, episode
 
     # ---- sampling ------------------------------------------------------------------------------
+    def _alive(self) -> torch.Tensor:
+        """Table rows of the sampleable episodes (cached until the next write)."""
+        if self._alive_rows is None:
+            self._alive_rows = self._ep_alive[: self._n].nonzero().squeeze(-1)
+        return self._alive_rows
+
     def sample(self, storage: Storage, batch_size: int):
         if batch_size != self.num_pairs:
             raise ValueError(
@@ -288,9 +294,7 @@ class TrajectoryPairSampler(Sampler):
                 f"sampler draws num_pairs={self.num_pairs} pairs; a pair buffer's batch_size counts "
                 "pairs: build it with batch_size=sampler.num_pairs."
             )
-        if self._alive_rows is None:
-            self._alive_rows = self._ep_alive[: self._n].nonzero().squeeze(-1)
-        alive = self._alive_rows
+        alive = self._alive()
         if alive.numel() < 2:
             raise RuntimeError(
                 f"TrajectoryPairSampler: {alive.numel()} complete episode(s) stored; pairs need at "
@@ -319,7 +323,7 @@ class TrajectoryPairSampler(Sampler):
         Returns ``(index, episode_id, returns)``: the storage rows of all their steps (episode by
         episode, in time order), each row's episode (0 = oldest of them) and their sparse returns.
         """
-        alive = self._ep_alive[: self._n].nonzero().squeeze(-1)[-n:]
+        alive = self._alive()[-n:]
         flat_pos, episode_id = self._gather_steps(self._ep_offset[alive], self._ep_len[alive])
         return self._flat[flat_pos], episode_id, self._ep_return[alive].float()
 

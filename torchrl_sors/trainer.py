@@ -102,7 +102,8 @@ class Trainer:
         self.wandb_id = uuid.uuid4().hex[:8]
         self.stop_signal: int | None = None  # set by a signal handler: checkpoint and stop
         self._train_returns: list[tuple[float, float]] = []
-        self._metrics: dict[str, float] = {}
+        self._metrics: dict[str, float] = {}  # latest update metrics, logged every log_interval
+        self._last_eval: dict[str, float] = {}
         checkpoint = latest_checkpoint(self.run_dir / "checkpoints")
         if checkpoint is not None:
             self.load_state(load_checkpoint(checkpoint))
@@ -153,7 +154,7 @@ class Trainer:
             bar.close()
             collector.shutdown()
             self._close_loggers()
-        return dict(self._metrics)
+        return {**self._metrics, **self._last_eval}
 
     def _periodic(self, before: int) -> None:
         cfg, now = self.cfg, self.env_steps
@@ -240,14 +241,13 @@ class Trainer:
                 delayed.append(td["next", "reward"].sum().item())
                 lengths.append(td.numel())
         returns = torch.tensor(true)
-        self._log(
-            {
-                "eval/true_return": returns.mean().item(),
-                "eval/true_return_std": returns.std(unbiased=False).item(),
-                "eval/delayed_return": _mean(delayed),
-                "eval/episode_length": _mean(lengths),
-            }
-        )
+        self._last_eval = {
+            "eval/true_return": returns.mean().item(),
+            "eval/true_return_std": returns.std(unbiased=False).item(),
+            "eval/delayed_return": _mean(delayed),
+            "eval/episode_length": _mean(lengths),
+        }
+        self._log(self._last_eval)
 
     def _log_train(self) -> None:
         metrics = dict(self._metrics)
