@@ -86,7 +86,8 @@ class RewardConfig:
     weight_decay: float = 1e-5
     discount: float | None = None  # of the predicted return; None: from the preset (released 1, paper sac.gamma)
     kendall_episodes: int = 50  # recent episodes of the Kendall-tau diagnostic
-    precision: str = "fp32"  # fp32 | bf16 (matrix products of the reward net under autocast)
+    precision: str = "fp32"  # fp32 | bf16 (input precision of the reward net's matrix products)
+    chunk_size: int | None = 1024  # rows per member per chunk of the hand-differentiated step; None: autograd
 
     def __post_init__(self):
         if self.precision not in ("fp32", "bf16"):
@@ -94,6 +95,8 @@ class RewardConfig:
         self.arch = None if self.arch is None else Preset(self.arch)
         _positive(self, "num_members", "update_every", "steps_per_update", "num_pairs", "lr", "kendall_episodes")
         _positive(self, "weight_decay", allow_zero=True)
+        if self.chunk_size is not None:
+            _positive(self, "chunk_size")
         if self.discount is not None and not 0 < self.discount <= 1:
             raise ValueError(f"config: reward.discount={self.discount} must be in (0, 1].")
 

@@ -12,6 +12,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import _reduce
 
+from torchrl_sors.chunked_reward import chunked_member_rewards
 from torchrl_sors.reward_ensemble import RewardEnsemble
 
 __all__ = ["PreferenceLoss", "episode_returns", "bradley_terry_loss"]
@@ -88,9 +89,14 @@ class PreferenceLoss(LossModule):
         num_episodes (int, optional): the number of episodes of every sample, if fixed; avoids a
             device sync and keeps the loss compilable. Read from ``episode_id`` otherwise.
         reduction ("mean" | "sum" | "none"): reduction over pairs and members. Defaults to "mean".
-        precision ("fp32" | "bf16"): precision of the reward net's matrix products. "bf16" runs
-            them under ``torch.autocast`` (bf16 matrix units where the CPU has them); returns and
+        precision ("fp32" | "bf16"): input precision of the reward net's matrix products. "bf16"
+            uses the CPU's bf16 matrix units (about 3 significant digits per product); returns and
             the loss are always summed in fp32. Defaults to "fp32".
+        chunk_size (int, optional): run the reward net through
+            :func:`~torchrl_sors.chunked_reward.chunked_member_rewards`, ``chunk_size`` rows per
+            member at a time with a hand-written backward: the same values, 2-3x faster on CPU for
+            whole-episode batches. ``None`` uses plain autograd (``torch.autocast`` for bf16).
+            Defaults to 1024.
         check_finite (bool): raise ``FloatingPointError`` on a non-finite loss. Defaults to True.
 
     Examples:
@@ -144,6 +150,7 @@ class PreferenceLoss(LossModule):
         num_episodes: int | None = None,
         reduction: Literal["mean", "sum", "none"] = "mean",
         precision: Literal["fp32", "bf16"] = "fp32",
+        chunk_size: int | None = 1024,
         check_finite: bool = True,
     ):
         super().__init__()
@@ -161,6 +168,10 @@ class PreferenceLoss(LossModule):
         self.num_episodes = num_episodes
         self.reduction = reduction
         self.precision = precision
+        bad_chunk = isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1
+        if chunk_size is not None and bad_chunk:
+            raise ValueError(f"PreferenceLoss: chunk_size={chunk_size!r} must be a positive integer or None.")
+        self.chunk_size = chunk_size
         self.check_finite = check_finite
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -176,6 +187,8 @@ class PreferenceLoss(LossModule):
         return ["loss_preference", "accuracy", "return_gap"]
 
     def _member_rewards(self, x: torch.Tensor) -> torch.Tensor:
+        if self.chunk_size is not None:
+            return chunked_member_rewards(self.reward_network, x, chunk_size=self.chunk_size, precision=self.precision)
         if self.precision == "fp32":
             return self.reward_network.member_rewards(x)
         with torch.autocast(x.device.type, dtype=torch.bfloat16):

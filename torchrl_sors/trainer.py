@@ -89,7 +89,9 @@ class Trainer:
                 device
             )
             self.sac_rb.append_transform(RewardRelabel(self.reward_net))  # fresh r_theta on every batch
-            self.pref_loss = PreferenceLoss(self.reward_net, discount=rc.discount, precision=rc.precision)
+            self.pref_loss = PreferenceLoss(
+                self.reward_net, discount=rc.discount, precision=rc.precision, chunk_size=rc.chunk_size
+            )
             decay = [p for n, p in self.reward_net.named_parameters() if not n.endswith("bias")]
             no_decay = [p for n, p in self.reward_net.named_parameters() if n.endswith("bias")]
             self.reward_optim = torch.optim.AdamW(
