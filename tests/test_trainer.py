@@ -82,3 +82,26 @@ def test_parallel_envs_keep_the_episode_bookkeeping_right(tmp_path):
         episode = sample[sample["episode_id"] == e]
         assert (episode["step_count"].reshape(-1) == torch.arange(episode.numel())).all()
         assert episode["next", "done"][-1].all()
+
+
+def test_concurrent_reward_rounds_keep_the_schedule_one_round_stale(tmp_path):
+    cfg = tiny_config()
+    cfg.reward.concurrent = True
+    trainer = Trainer(cfg, tmp_path)
+    trainer.train()
+    learner = trainer.reward_learner
+    # round 1 (step 500) is waited for, round 2 (step 1000) runs beside SAC and is still uncollected
+    assert trainer.reward_updates == 3 and learner.pending
+    assert trainer.sac_updates == 2 * 11  # SAC starts at the first round, as in the plain schedule
+    assert trainer.reward_net is not learner.trained_net
+    before = [p.clone() for p in trainer.reward_net.parameters()]
+    assert learner.collect()["steps"] == 3
+    for p, q, b in zip(trainer.reward_net.parameters(), learner.trained_net.parameters(), before):
+        assert torch.equal(p, q) and not torch.equal(p, b)
+
+    cfg = tiny_config()
+    cfg.total_steps, cfg.reward.concurrent = 1500, True
+    resumed = Trainer(cfg, tmp_path)  # the checkpoint at 1000 holds round 2, finished and uncollected
+    assert resumed.env_steps == 1000 and resumed.reward_learner.pending
+    resumed.train()
+    assert resumed.reward_updates == 6 and resumed.reward_learner.pending  # round 2 collected at 1500

@@ -88,6 +88,7 @@ class RewardConfig:
     kendall_episodes: int = 50  # recent episodes of the Kendall-tau diagnostic
     precision: str = "fp32"  # fp32 | bf16 (input precision of the reward net's matrix products)
     chunk_size: int | None = 1024  # rows per member per chunk of the hand-differentiated step; None: autograd
+    concurrent: bool = False  # reward rounds on a background thread, SAC one round staler (2-core CPUs)
 
     def __post_init__(self):
         if self.precision not in ("fp32", "bf16"):

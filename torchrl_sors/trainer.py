@@ -10,6 +10,7 @@ updates; with SORS the SAC updates start after the first reward update.
 
 from __future__ import annotations
 
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -38,6 +39,7 @@ from torchrl_sors.envs import make_env
 from torchrl_sors.pair_sampler import TrajectoryPairSampler
 from torchrl_sors.preference_loss import PreferenceLoss, episode_returns
 from torchrl_sors.reward_ensemble import RewardEnsemble
+from torchrl_sors.reward_learner import RewardLearner
 from torchrl_sors.reward_relabel import RewardRelabel
 
 __all__ = ["Trainer", "NonFiniteError"]
@@ -76,7 +78,9 @@ class Trainer:
         self.actor, self.sac_loss, self.update_loss, self.sac_optim, self.target_update = make_sac(
             self.env, cfg.sac, reward_key=REWARD_KEY[cfg.algo], device=device
         )
-        # One storage for SAC transitions and SORS episodes: every step is held once.
+        # One storage for SAC transitions and SORS episodes: every step is held once. Writes and
+        # pair draws share a lock, as a concurrent reward learner draws pairs from its own thread.
+        self._buffer_lock = threading.Lock()
         self.storage = LazyTensorStorage(cfg.buffer_size, device=device)
         self.sac_rb = TensorDictReplayBuffer(storage=self.storage, batch_size=cfg.sac.batch_size)
         if self.sors:
@@ -88,16 +92,22 @@ class Trainer:
             self.reward_net = RewardEnsemble.from_env(self.env, preset=rc.arch.value, num_members=rc.num_members).to(
                 device
             )
-            self.sac_rb.append_transform(RewardRelabel(self.reward_net))  # fresh r_theta on every batch
-            self.pref_loss = PreferenceLoss(
+            pref_loss = PreferenceLoss(
                 self.reward_net, discount=rc.discount, precision=rc.precision, chunk_size=rc.chunk_size
             )
             decay = [p for n, p in self.reward_net.named_parameters() if not n.endswith("bias")]
             no_decay = [p for n, p in self.reward_net.named_parameters() if n.endswith("bias")]
-            self.reward_optim = torch.optim.AdamW(
+            reward_optim = torch.optim.AdamW(
                 [{"params": decay, "weight_decay": rc.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
                 lr=rc.lr,
             )
+            if rc.concurrent:  # the background thread draws pairs from its own generator
+                self.pairs._rng = torch.Generator().manual_seed(cfg.seed + 7919)
+            self.reward_learner = RewardLearner(
+                pref_loss, reward_optim, self._sample_pairs, steps=rc.steps_per_update, concurrent=rc.concurrent
+            )
+            self.reward_net = self.reward_learner.reward_net  # relabels; a copy of the trained net if concurrent
+            self.sac_rb.append_transform(RewardRelabel(self.reward_net))  # fresh r_theta on every batch
         self.env_steps = self.sac_updates = self.reward_updates = self.episodes = 0
         self.wall_before = 0.0  # training seconds of earlier sessions of a resumed run
         self._wall_start = time.perf_counter()
@@ -129,16 +139,12 @@ class Trainer:
         try:
             for batch in collector:
                 before, self.env_steps = self.env_steps, self.env_steps + batch.numel()
-                with timeit("replay_extend"):
+                with timeit("replay_extend"), self._buffer_lock:
                     self.sac_rb.extend(batch.reshape(-1))
+                    pairs_ready = self.sors and self.pairs.ready
                 self._record_episodes(batch)
                 learning = self.env_steps >= cfg.warmup_steps
-                if (
-                    self.sors
-                    and learning
-                    and self.pairs.ready
-                    and _crossed(before, self.env_steps, cfg.reward.update_every)
-                ):
+                if pairs_ready and learning and _crossed(before, self.env_steps, cfg.reward.update_every):
                     with timeit("reward_update"):
                         self._update_reward()
                 if learning and (self.reward_updates > 0 or not self.sors):
@@ -155,6 +161,8 @@ class Trainer:
         finally:
             bar.close()
             collector.shutdown()
+            if self.sors:
+                self.reward_learner.close()
             self._close_loggers()
         return {**self._metrics, **self._last_eval}
 
@@ -172,25 +180,33 @@ class Trainer:
                 self.save()
 
     # ---- updates -------------------------------------------------------------------------------
+    def _sample_pairs(self):
+        with self._buffer_lock:
+            return self.pair_rb.sample()
+
     def _update_reward(self) -> None:
-        totals = torch.zeros(3)
-        for _ in range(self.cfg.reward.steps_per_update):
-            out = self.pref_loss(self.pair_rb.sample())
-            self.reward_optim.zero_grad()
-            out["loss_preference"].backward()
-            self.reward_optim.step()
-            totals += torch.stack([out["loss_preference"].detach(), out["accuracy"], out["return_gap"]])
-            self.reward_updates += 1
-        self._check_finite("reward network parameters", self.reward_net.parameters())
-        loss, accuracy, gap = (totals / self.cfg.reward.steps_per_update).tolist()
-        self._metrics.update({"reward/loss": loss, "reward/accuracy": accuracy, "reward/return_gap": gap})
+        """One reward round. Concurrent: collect the round started at the last reward update (SAC
+        then learns from it), start the next; only the first round is waited for at once."""
+        learner = self.reward_learner
+        if learner.pending:
+            with timeit("reward_wait"):
+                self._reward_round_done(learner.collect())
+        learner.submit()
+        if not learner.concurrent or self.reward_updates == 0:
+            with timeit("reward_wait"):
+                self._reward_round_done(learner.collect())
+
+    def _reward_round_done(self, done: dict[str, float]) -> None:
+        self.reward_updates += done["steps"]
+        self._metrics.update({f"reward/{k}": done[k] for k in ("loss", "accuracy", "return_gap")})
         self._metrics.update(self._reward_diagnostics())
 
     @torch.no_grad()
     def _reward_diagnostics(self) -> dict[str, float]:
         """Kendall tau between learned and true returns of recent episodes, and the reward's scale."""
-        index, episode_id, _ = self.pairs.latest_episodes(self.cfg.reward.kendall_episodes)
-        steps = self.storage[index]
+        with self._buffer_lock:
+            index, episode_id, _ = self.pairs.latest_episodes(self.cfg.reward.kendall_episodes)
+            steps = self.storage[index]
         n = int(episode_id.max()) + 1
         learned = self.reward_net.reward(self.reward_net.inputs(steps)).reshape(-1)
         true = steps["next", "dense_reward"].reshape(-1)
@@ -318,11 +334,9 @@ class Trainer:
             "rng": rng_state(),
         }
         if self.sors:
-            state.update(
-                pair_sampler=self.pairs.state_dict(),
-                reward_net=self.reward_net.state_dict(),
-                reward_optim=self.reward_optim.state_dict(),
-            )
+            state.update(pair_sampler=self.pairs.state_dict(), reward_learner=self.reward_learner.state_dict())
+            if self.pairs._rng is not None:
+                state["pair_rng"] = self.pairs._rng.get_state()
         return state
 
     def load_state(self, state: dict) -> None:
@@ -344,8 +358,9 @@ class Trainer:
         if self.sors:
             self.pairs.load_state_dict(state["pair_sampler"])
             self.pairs.drop_open_episodes()  # the envs restart: their unfinished episodes never end
-            self.reward_net.load_state_dict(state["reward_net"])
-            self.reward_optim.load_state_dict(state["reward_optim"])
+            self.reward_learner.load_state_dict(state["reward_learner"])
+            if self.pairs._rng is not None and "pair_rng" in state:
+                self.pairs._rng.set_state(state["pair_rng"])
         set_rng_state(state["rng"])
         self.env.set_seed(self.cfg.seed + self.env_steps)
 
