@@ -1,10 +1,11 @@
 """Milliseconds per reward SGD step at the paper's size: 10 pairs x 2 episodes x 1000 steps x 4 members.
 
-    python benchmarks/reward_update.py [--threads 1] [--repeats 10] [--in-features 23]
+    python benchmarks/reward_update.py [--threads 1] [--repeats 10] [--in-features 23] [--chunk-sizes 256 1024]
 
 Each member gets its own 10 pairs (the released code), so one step runs every member over 20,000
 steps: 80,000 (s, a) rows through the ensemble, forward and backward, then AdamW. Prints one line per
-(preset, precision). `in_features` defaults to HalfCheetah-v5's 17 + 6.
+(preset, path, precision): the plain autograd path (`reward.chunk_size=null`; bf16 by autocast) and
+the chunked, hand-differentiated path at each chunk size. `in_features` defaults to HalfCheetah-v5's 17 + 6.
 """
 
 from __future__ import annotations
@@ -53,18 +54,21 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--in-features", type=int, default=23)
     parser.add_argument("--episode-steps", type=int, default=1000)
+    parser.add_argument("--chunk-sizes", type=int, nargs="*", default=[256, 1024], help="chunked paths to time")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     sample = make_sample(args.in_features, length=args.episode_steps)
     print(f"threads={args.threads} rows={sample.numel()} (4 members x 20 episodes x {args.episode_steps} steps)")
     for preset in ("released", "paper"):
-        for precision in ("fp32", "bf16"):
-            net = RewardEnsemble(args.in_features, preset=preset)
-            loss_fn = PreferenceLoss(net, precision=precision)
-            optim = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-5)
-            ms = time_step(loss_fn, optim, sample, args.repeats)
-            print(f"preset={preset:8s} precision={precision}: {ms:7.1f} ms per reward SGD step")
+        for chunk_size in (None, *args.chunk_sizes):
+            for precision in ("fp32", "bf16"):
+                net = RewardEnsemble(args.in_features, preset=preset)
+                loss_fn = PreferenceLoss(net, precision=precision, chunk_size=chunk_size)
+                optim = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-5)
+                ms = time_step(loss_fn, optim, sample, args.repeats)
+                path = "autograd" if chunk_size is None else f"chunk_size={chunk_size}"
+                print(f"preset={preset:8s} {path:15s} precision={precision}: {ms:7.1f} ms per reward SGD step")
 
 
 if __name__ == "__main__":

@@ -22,7 +22,7 @@ from torchrl._utils import timeit
 from torchrl_sors.config import TrainConfig, apply_preset
 from torchrl_sors.trainer import Trainer
 
-PHASES = ("sac_update", "sac_sample", "reward_update", "replay_extend", "logging")
+PHASES = ("sac_update", "sac_sample", "reward_update", "reward_wait", "replay_extend", "logging")
 
 
 class TimedTrainer(Trainer):

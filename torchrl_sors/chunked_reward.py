@@ -67,6 +67,7 @@ class _ChunkedEnsembleRewards(torch.autograd.Function):
         grad_head = torch.zeros_like(head)
         transposed = [w.mT.contiguous() for w in weights]
         head_w = head[:, None, :num_features]
+        ones = torch.ones(head.shape[0], 1, chunk_size, dtype=dtype, device=head.device)
         for i, (x, layers) in enumerate(zip(ctx.inputs, ctx.activations)):
             g = grad_rewards[:, i * chunk_size : (i + 1) * chunk_size, None]
             phi = layers[-1]
@@ -79,7 +80,8 @@ class _ChunkedEnsembleRewards(torch.autograd.Function):
                     grad_w[layer].baddbmm_(below.mT, dz)
                 else:  # a bf16 product, accumulated over chunks in fp32
                     grad_w[layer] += torch.bmm(below.mT, dz)
-                grad_b[layer] += dz.sum(1, keepdim=True, dtype=torch.float32)
+                # the bias gradient as a product with ones: a bf16 tensor's sum(dtype=fp32) is ~10x slower
+                grad_b[layer] += torch.bmm(ones[:, :, : dz.shape[1]], dz)
                 if layer > 0:
                     dz = torch.ops.aten.tanh_backward(torch.bmm(dz, transposed[layer]), below)
         if head.shape[-1] > num_features:
