@@ -23,13 +23,17 @@ def _stacked_layers(params) -> list[tuple[torch.Tensor, torch.Tensor]]:
 
 
 def _q_values(layers, x: torch.Tensor) -> torch.Tensor:
-    """All Q-nets at once: ``x`` ``[B, in]`` -> ``[N, B]``; ReLU between layers (the agent's MLP)."""
-    h = x.expand(layers[0][0].shape[0], *x.shape)
+    """All Q-nets at once: ``x`` ``[B, in]`` -> ``[N, B]``; ReLU between layers (the agent's MLP).
+
+    Runs in the transposed layout ``h^T = W h^T + b`` ([N, features, B]): the weights' gradient
+    then comes out in their own [N, out, in] layout, which saves a transposing copy per update.
+    """
+    h = x.t().expand(layers[0][0].shape[0], x.shape[1], x.shape[0])
     for i, (weight, bias) in enumerate(layers):
-        h = torch.baddbmm(bias.unsqueeze(1), h, weight.transpose(1, 2))
+        h = torch.baddbmm(bias.unsqueeze(-1), weight, h)
         if i < len(layers) - 1:
             h = torch.relu(h)
-    return h.squeeze(-1)
+    return h.squeeze(1)
 
 
 class FusedSACLoss:
