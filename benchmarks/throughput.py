@@ -78,9 +78,11 @@ def main() -> None:
     split["collect"] = wall - sum(split.values())
     parts = " ".join(f"{k}={v:.1f}s" for k, v in split.items())
     extra = f" {' '.join(args.overrides)}" if args.overrides else ""
+    compile_s = p1.get("compile", 0.0)
+    compiled = f"; compile (first update, before the window) {compile_s:.1f} s" if compile_s else ""
     print(
         f"torchrl_sors {args.algo} {args.env} threads={args.threads}{extra}: "
-        f"{(s1 - s0) / wall:.1f} env steps/s over {s1 - s0} steps ({wall:.1f} s; {parts})"
+        f"{(s1 - s0) / wall:.1f} env steps/s over {s1 - s0} steps ({wall:.1f} s; {parts}){compiled}"
     )
 
 

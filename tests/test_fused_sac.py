@@ -38,6 +38,34 @@ def test_fused_losses_and_gradients_equal_sacloss(env_id):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
 
 
+def test_compiled_fused_losses_and_gradients_equal_sacloss(monkeypatch):
+    """`compile=true`: torch.compile of the fused losses, with inductor drawing eager's random numbers."""
+    import torch._inductor.config as inductor_config
+
+    monkeypatch.setattr(inductor_config, "fallback_random", True)  # same noise as eager, to compare
+    torch.manual_seed(0)
+    env = make_env(EnvConfig(name="x", id="Hopper-v5", max_episode_steps=100), seed=0)
+    cfg = SACConfig(hidden_sizes=[64, 64], qvalue_lr=1e-3, impl="fused")
+    _, loss, compiled, optim, _ = make_sac(env, cfg, reward_key="reward", compile=True)
+    assert hasattr(compiled.losses, "_torchdynamo_orig_callable")  # wrapped by torch.compile
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), batch_size=64)
+    rb.extend(env.rollout(300, break_when_any_done=False).reshape(-1))
+    batch = rb.sample()
+    params = [p for group in optim.param_groups for p in group["params"]]
+    results = []
+    for fn in (loss, compiled):
+        optim.zero_grad()
+        torch.manual_seed(1)
+        out = fn(batch.clone())
+        (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
+        results.append(({k: out[k].detach().clone() for k in KEYS}, [p.grad.clone() for p in params]))
+    (ref, ref_grads), (got, got_grads) = results
+    for k in KEYS:
+        torch.testing.assert_close(got[k], ref[k], rtol=1e-5, atol=1e-6)
+    for a, b in zip(got_grads, ref_grads):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+
+
 def test_fused_refuses_a_loss_it_does_not_reproduce():
     from torchrl.objectives import SACLoss
 

@@ -14,14 +14,16 @@ from torchrl_sors.fused_sac import FusedSACLoss
 __all__ = ["make_sac"]
 
 
-def make_sac(env: EnvBase, cfg: SACConfig, *, reward_key: str, device: str = "cpu"):
+def make_sac(env: EnvBase, cfg: SACConfig, *, reward_key: str, device: str = "cpu", compile: bool = False):
     """SAC for ``env``'s specs: 2 Q-nets, auto-tuned entropy (target -|A|), Adam, Polyak targets.
 
     Returns ``(actor, loss, update_loss, optimizer, target_updater)``. ``loss`` is TorchRL's
     ``SACLoss`` reading its reward from ``("next", reward_key)``; ``update_loss`` computes the losses
     for the updates: ``loss`` itself (``cfg.impl="torchrl"``) or a :class:`FusedSACLoss` on its
     parameters (``"fused"``). The optimiser has one parameter group per part so that the actor, the
-    Q-functions and the temperature each get their own learning rate.
+    Q-functions and the temperature each get their own learning rate. ``compile=True`` wraps the
+    loss computation in ``torch.compile`` (``mode="reduce-overhead"``, i.e. CUDA graphs, on CUDA);
+    the parameters stay those of ``loss``.
     """
     action_spec = env.action_spec_unbatched.to(device)
     n_act = action_spec.shape[-1]
@@ -52,6 +54,12 @@ def make_sac(env: EnvBase, cfg: SACConfig, *, reward_key: str, device: str = "cp
     update_loss = loss
     if cfg.impl == "fused":
         update_loss = FusedSACLoss(loss, actor_net, reward_key=reward_key, gamma=cfg.gamma, action_spec=action_spec)
+    if compile:
+        mode = "reduce-overhead" if torch.device(device).type == "cuda" else None
+        if cfg.impl == "fused":  # compile the pure tensor function; reading the batch stays eager
+            update_loss.losses = torch.compile(update_loss.losses, mode=mode)
+        else:
+            update_loss = torch.compile(loss, mode=mode)
     optimizer = torch.optim.Adam(
         [
             {"params": list(loss.actor_network_params.flatten_keys().values()), "lr": cfg.actor_lr},

@@ -10,6 +10,7 @@ updates; with SORS the SAC updates start after the first reward update.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 import uuid
@@ -76,7 +77,7 @@ class Trainer:
         self.env = make_env(cfg.env, seed=cfg.seed, device=device)
         self.eval_env = make_env(cfg.env, seed=cfg.seed + 1_000_003, num_envs=1, device=device)
         self.actor, self.sac_loss, self.update_loss, self.sac_optim, self.target_update = make_sac(
-            self.env, cfg.sac, reward_key=REWARD_KEY[cfg.algo], device=device
+            self.env, cfg.sac, reward_key=REWARD_KEY[cfg.algo], device=device, compile=cfg.compile
         )
         # One storage for SAC transitions and SORS episodes: every step is held once. Writes and
         # pair draws share a lock, as a concurrent reward learner draws pairs from its own thread.
@@ -133,6 +134,7 @@ class Trainer:
             init_random_frames=cfg.warmup_steps - self.env_steps if random_warmup else None,
             exploration_type=ExplorationType.RANDOM,
         )
+        self._first_sac_update = self.sac_updates
         bar = tqdm(total=cfg.total_steps, initial=self.env_steps, unit="step", disable=not cfg.logger.progress)
         if self.env_steps == 0:
             self._evaluate()  # the untrained policy: where every curve starts
@@ -223,12 +225,15 @@ class Trainer:
         for _ in range(self.cfg.sac.updates_per_round):
             with timeit("sac_sample"):
                 batch = self.sac_rb.sample()
-            out = self.update_loss(batch)
-            loss = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
-            if not torch.isfinite(loss):
-                raise FloatingPointError(f"non-finite SAC loss { ({k: out[k].item() for k in names[:3]}) }")
-            self.sac_optim.zero_grad()
-            loss.backward()
+            # with compile=true, this session's first update compiles forward and backward: timed apart
+            first_compiled = self.cfg.compile and self.sac_updates == self._first_sac_update
+            with timeit("compile") if first_compiled else contextlib.nullcontext():
+                out = self.update_loss(batch)
+                loss = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
+                if not torch.isfinite(loss):
+                    raise FloatingPointError(f"non-finite SAC loss { ({k: out[k].item() for k in names[:3]}) }")
+                self.sac_optim.zero_grad()
+                loss.backward()
             self.sac_optim.step()
             self.target_update.step()
             totals += torch.stack([out[k].detach().float().reshape(()) for k in names])
