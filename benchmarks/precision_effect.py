@@ -1,10 +1,12 @@
-"""Effect of `reward.precision=bf16` on reward learning, on the replay buffer of a real run.
+"""Effect of the reward step's fast paths on reward learning, on the replay buffer of a real run.
 
     python benchmarks/precision_effect.py RUN_DIR [--steps 300] [--threads 1]
 
-Loads the latest checkpoint of a SORS run (its replay buffer and episode index), then trains two
+Loads the latest checkpoint of a SORS run (its replay buffer and episode index), then trains three
 reward ensembles from the same initialisation on the same sequence of pairs (10 per member, 4
-members, the paper's step), one in fp32 and one in bf16, and prints for each: the mean loss over
+members, the paper's step): plain autograd in fp32 with denormals kept (the reference), the
+chunked path in fp32 with denormals flushed (`flush_denormal=true`, the default) and the chunked
+path in bf16 (`reward.precision=bf16`). Prints for each: the mean loss over
 the last 50 steps, the pair accuracy on 500 fixed pairs, the Kendall tau of learned vs true return
 over the 50 newest episodes, and ms per SGD step.
 """
@@ -51,9 +53,15 @@ def main() -> None:
     print(f"{args.run_dir}: {train.num_episodes} episodes, {len(storage)} steps; {args.steps} SGD steps each")
 
     base = RewardEnsemble.from_env(make_env(cfg.env, seed=0), preset=cfg.reward.arch.value)
-    for precision in ("fp32", "bf16"):
+    variants = [  # (name, precision, chunk_size, flush_denormal)
+        ("fp32 autograd, denormals kept", "fp32", None, False),
+        ("fp32 chunked, denormals flushed", "fp32", 1024, True),
+        ("bf16 chunked, denormals flushed", "bf16", 1024, True),
+    ]
+    for name, precision, chunk_size, flush in variants:
+        torch.set_flush_denormal(flush)
         net = copy.deepcopy(base)
-        loss_fn = PreferenceLoss(net, precision=precision)
+        loss_fn = PreferenceLoss(net, precision=precision, chunk_size=chunk_size)
         optim = torch.optim.AdamW(net.parameters(), lr=cfg.reward.lr, weight_decay=cfg.reward.weight_decay)
         torch.manual_seed(1)
         losses, elapsed = [], 0.0
@@ -73,7 +81,7 @@ def main() -> None:
             tau = kendall_tau(episode_returns(learned, episode_id, len(true_returns)), true_returns)
         tail = sum(losses[-50:]) / len(losses[-50:])
         print(
-            f"{precision}: loss (last 50 steps) {tail:.4f}, pair accuracy {accuracy:.3f}, Kendall tau {tau:.3f}, "
+            f"{name}: loss (last 50 steps) {tail:.4f}, pair accuracy {accuracy:.3f}, Kendall tau {tau:.3f}, "
             f"{elapsed / args.steps * 1000:.1f} ms per step"
         )
 

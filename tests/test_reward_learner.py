@@ -93,3 +93,15 @@ def test_state_keeps_a_finished_uncollected_round():
         torch.testing.assert_close(p, q, rtol=0, atol=0)
     learner.close()
     restored.close()
+
+
+@pytest.mark.parametrize("flush", [True, False])
+def test_background_thread_gets_the_denormal_setting(flush):
+    learner = make_learner(RewardEnsemble(6), concurrent=True)
+    learner.close()
+    learner = RewardLearner(
+        learner.loss, learner.optimizer, pair_samples(0), steps=1, concurrent=True, flush_denormal=flush
+    )
+    tiny = learner._executor.submit(lambda: (torch.tensor([1e-39]) * 1.0).item()).result()
+    assert (tiny == 0.0) == flush  # 1e-39 is an fp32 denormal: flushed to zero, or kept
+    learner.close()

@@ -130,6 +130,7 @@ class TrainConfig:
     checkpoint_interval: int = 50_000
     device: str = "cpu"
     num_threads: int = 1
+    flush_denormal: bool = True  # flush fp32 denormals to zero: saturating tanh nets otherwise run ~2x slower
     compile: bool = False  # torch.compile the SAC losses (CUDA graphs on cuda); first-call time logged as time/compile
     resume: str | None = None  # a run directory to continue
     sac: SACConfig = field(default_factory=SACConfig)

@@ -150,11 +150,12 @@ def plot(runs, out, *, ema: float = 0.0) -> Path:
         ax.set(title=env, xlabel="env steps")
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("true eval return" + (f" (EMA {ema:g})" if ema else ""))
-    fig.legend(handles.values(), handles.keys(), loc="lower center", ncol=len(handles), frameon=False)
-    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    ncol = min(len(handles), max(1, 2 * len(envs)))  # a single panel is too narrow for three labels
+    fig.legend(handles.values(), handles.keys(), loc="lower center", ncol=ncol, frameon=False)
+    fig.tight_layout(rect=(0, 0.08 * -(-len(handles) // ncol), 1, 1))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=150)
+    fig.savefig(out, dpi=150, bbox_inches="tight")
     return out
 
 

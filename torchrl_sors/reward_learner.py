@@ -38,6 +38,8 @@ class RewardLearner:
     Keyword Args:
         steps (int): SGD steps per round. Defaults to 100.
         concurrent (bool): run rounds on a background thread. Defaults to False.
+        flush_denormal (bool, optional): ``torch.set_flush_denormal`` for the background thread
+            (the flag is per thread); ``None`` leaves the thread's default. Defaults to None.
 
     Examples:
         >>> import torch
@@ -67,6 +69,7 @@ class RewardLearner:
         *,
         steps: int = 100,
         concurrent: bool = False,
+        flush_denormal: bool | None = None,
     ):
         if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
             raise ValueError(f"RewardLearner: steps={steps!r} must be a positive integer.")
@@ -75,7 +78,12 @@ class RewardLearner:
         self.trained_net = loss.reward_network
         #: The network that relabels SAC batches: the trained one, or its last collected copy.
         self.reward_net = copy.deepcopy(self.trained_net) if concurrent else self.trained_net
-        self._executor = ThreadPoolExecutor(1, thread_name_prefix="sors-reward") if concurrent else None
+        self._executor = None
+        if concurrent:
+            init = (torch.set_flush_denormal, (flush_denormal,)) if flush_denormal is not None else (None, ())
+            self._executor = ThreadPoolExecutor(
+                1, thread_name_prefix="sors-reward", initializer=init[0], initargs=init[1]
+            )
         self._future: Future | None = None
         self._done: dict[str, float] | None = None  # metrics of a finished round not collected yet
 

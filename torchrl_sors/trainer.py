@@ -72,6 +72,7 @@ class Trainer:
         self.cfg, self.run_dir = cfg, Path(run_dir)
         self.sors = cfg.algo == Algo.sors
         torch.set_num_threads(cfg.num_threads)
+        torch.set_flush_denormal(cfg.flush_denormal)  # this thread's; RewardLearner sets its own
         torch.manual_seed(cfg.seed)
         device = cfg.device
         self.env = make_env(cfg.env, seed=cfg.seed, device=device)
@@ -105,7 +106,12 @@ class Trainer:
             if rc.concurrent:  # the background thread draws pairs from its own generator
                 self.pairs._rng = torch.Generator().manual_seed(cfg.seed + 7919)
             self.reward_learner = RewardLearner(
-                pref_loss, reward_optim, self._sample_pairs, steps=rc.steps_per_update, concurrent=rc.concurrent
+                pref_loss,
+                reward_optim,
+                self._sample_pairs,
+                steps=rc.steps_per_update,
+                concurrent=rc.concurrent,
+                flush_denormal=cfg.flush_denormal,
             )
             self.reward_net = self.reward_learner.reward_net  # relabels; a copy of the trained net if concurrent
             self.sac_rb.append_transform(RewardRelabel(self.reward_net))  # fresh r_theta on every batch
@@ -147,8 +153,7 @@ class Trainer:
                 self._record_episodes(batch)
                 learning = self.env_steps >= cfg.warmup_steps
                 if pairs_ready and learning and _crossed(before, self.env_steps, cfg.reward.update_every):
-                    with timeit("reward_update"):
-                        self._update_reward()
+                    self._update_reward()  # timed inside: reward_update (the rounds), reward_wait
                 if learning and (self.reward_updates > 0 or not self.sors):
                     with timeit("sac_update"):
                         self._update_sac()

@@ -1,0 +1,6 @@
+- seed=2
+- algo=sors
+- +env=hopper
+- total_steps=100000
+- logger.wandb=disabled
+- logger.progress=False
