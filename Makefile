@@ -40,6 +40,7 @@ format: setup
 reproduce-hopper: setup
 	$(PY) -m torchrl_sors.train -m seed=0,1,2 algo=sors,sac,sac_dense +env=hopper total_steps=100000 \
 		reward.precision=fp32 reward.concurrent=false \
-		logger.wandb=disabled logger.progress=false hydra.sweep.dir=$(HOPPER_100K)/runs
+		logger.wandb=disabled logger.progress=false hydra.sweep.dir=$(HOPPER_100K)/runs \
+		'hydra.sweep.subdir=$${sors_run_name:_}'  # the committed runs' names (only env, algo, seed vary)
 	$(PY) -m torchrl_sors.plot $(HOPPER_100K)/runs --ema 0.6 --steps 25000,50000,75000,100000 \
 		--out $(HOPPER_100K)/figure.png --table $(HOPPER_100K)/table.md

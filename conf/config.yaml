@@ -11,7 +11,7 @@ hydra:
     dir: outputs/${sors_run_name:/}_${now:%Y-%m-%d_%H-%M-%S}
   sweep:
     dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${sors_run_name:_}
+    subdir: ${hydra.job.num}_${sors_run_name:_}  # the job number: sweeps over other keys never share a dir
   job:
     chdir: false
   launcher:

@@ -133,7 +133,7 @@ def test_joblib_multirun_and_plot(tmp_path):
     sweep = tmp_path / "sweep"
     train("-m", "seed=0,1", *SMOKE, "logger.wandb=disabled", f"hydra.sweep.dir={sweep}", cwd=tmp_path, timeout=400)
     runs = sorted(p.name for p in sweep.iterdir() if (p / "checkpoints" / "latest").exists())
-    assert runs == ["hopper_sors_seed0", "hopper_sors_seed1"]
+    assert runs == ["0_hopper_sors_seed0", "1_hopper_sors_seed1"]
     out = subprocess.run(
         [sys.executable, "-m", "torchrl_sors.plot", str(sweep), "--out", str(tmp_path / "fig.png")],
         capture_output=True,

@@ -1,9 +1,11 @@
 """torchrl_sors: Self-supervised Online Reward Shaping (SORS) as TorchRL components."""
 
+from torchrl_sors.chunked_reward import chunked_member_rewards
 from torchrl_sors.delayed_reward import DelayedReward
 from torchrl_sors.pair_sampler import TrajectoryPairSampler
 from torchrl_sors.preference_loss import PreferenceLoss, bradley_terry_loss, episode_returns
 from torchrl_sors.reward_ensemble import REWARD_PRESETS, RewardEnsemble
+from torchrl_sors.reward_learner import RewardLearner
 from torchrl_sors.reward_relabel import RewardRelabel
 
 __version__ = "0.1.0"
@@ -15,6 +17,8 @@ __all__ = [
     "REWARD_PRESETS",
     "PreferenceLoss",
     "RewardRelabel",
+    "RewardLearner",
+    "chunked_member_rewards",
     "episode_returns",
     "bradley_terry_loss",
 ]
