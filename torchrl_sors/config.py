@@ -9,6 +9,7 @@ where the two differ (see ``../shared/reference/paper_results.md`` and the READM
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from enum import Enum
 
@@ -129,7 +130,7 @@ class TrainConfig:
     eval_episodes: int = 5
     checkpoint_interval: int = 50_000
     device: str = "cpu"
-    num_threads: int = 1
+    num_threads: int | None = None  # None: this process's cores / joblib n_jobs (halved with reward.concurrent)
     flush_denormal: bool = True  # flush fp32 denormals to zero: saturating tanh nets otherwise run ~2x slower
     compile: bool = False  # torch.compile the SAC losses (CUDA graphs on cuda); first-call time logged as time/compile
     resume: str | None = None  # a run directory to continue
@@ -139,7 +140,9 @@ class TrainConfig:
 
     def __post_init__(self):
         self.algo, self.preset = Algo(self.algo), Preset(self.preset)
-        _positive(self, "total_steps", "eval_interval", "eval_episodes", "checkpoint_interval", "num_threads")
+        _positive(self, "total_steps", "eval_interval", "eval_episodes", "checkpoint_interval")
+        if self.num_threads is not None:
+            _positive(self, "num_threads")
         _positive(self, "buffer_size")
         _positive(self, "warmup_steps", allow_zero=True)
         if self.warmup_policy not in (None, "random", "policy"):
@@ -175,3 +178,15 @@ def apply_preset(cfg: TrainConfig) -> TrainConfig:
 
 def register_configs() -> None:
     ConfigStore.instance().store(name="train_schema", node=TrainConfig)
+
+
+def default_threads(cfg: TrainConfig, *, jobs: int = 1) -> int:
+    """Intra-op threads when ``num_threads`` is None: the cores this process may use, shared by
+    ``jobs`` parallel runs and, with ``reward.concurrent``, by the two training threads."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    if jobs < 0:  # joblib's convention: -1 all cores, -2 all but one, ...
+        jobs = max(1, cores + 1 + jobs)
+    threads = max(1, cores // max(1, jobs))
+    if cfg.algo == Algo.sors and cfg.reward.concurrent:
+        threads = max(1, threads // 2)
+    return threads

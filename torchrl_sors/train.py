@@ -17,10 +17,11 @@ from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_sors.checkpoint import CheckpointError
-from torchrl_sors.config import TrainConfig, apply_preset, register_configs
+from torchrl_sors.config import TrainConfig, apply_preset, default_threads, register_configs
 
 CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
 ENV_CHOICES = sorted(p.stem for p in (Path(CONF_DIR) / "env").glob("*.yaml"))
@@ -59,6 +60,10 @@ def resolve_config(cfg: DictConfig) -> tuple[TrainConfig, Path]:
         train_cfg = apply_preset(OmegaConf.to_object(cfg))
     except ValueError as err:
         _fail(str(err))
+    if train_cfg.num_threads is None:  # one share of the cores per parallel job of a joblib multirun
+        hydra_cfg = HydraConfig.get()
+        multirun = hydra_cfg.mode == RunMode.MULTIRUN
+        train_cfg.num_threads = default_threads(train_cfg, jobs=hydra_cfg.launcher.get("n_jobs", 1) if multirun else 1)
     return train_cfg, run_dir
 
 

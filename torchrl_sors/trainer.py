@@ -34,7 +34,7 @@ from torchrl_sors.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from torchrl_sors.config import Algo, TrainConfig
+from torchrl_sors.config import Algo, TrainConfig, default_threads
 from torchrl_sors.diagnostics import kendall_tau
 from torchrl_sors.envs import make_env
 from torchrl_sors.pair_sampler import TrajectoryPairSampler
@@ -71,7 +71,7 @@ class Trainer:
     def __init__(self, cfg: TrainConfig, run_dir: Path):
         self.cfg, self.run_dir = cfg, Path(run_dir)
         self.sors = cfg.algo == Algo.sors
-        torch.set_num_threads(cfg.num_threads)
+        torch.set_num_threads(cfg.num_threads or default_threads(cfg))
         torch.set_flush_denormal(cfg.flush_denormal)  # this thread's; RewardLearner sets its own
         torch.manual_seed(cfg.seed)
         device = cfg.device
