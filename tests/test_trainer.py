@@ -50,6 +50,10 @@ def test_sors_schedule_counts(tmp_path):
     assert trainer.reward_updates == 3 * 2  # at steps 500 and 1000
     assert trainer.sac_updates == 2 * 11  # from the first reward update on
     assert trainer.env_steps == 1000
+    stored = set(trainer.storage[:1].keys(True, True))
+    assert {"observation", "action", ("next", "observation"), ("next", "terminated"), ("next", "reward")} <= stored
+    assert {("next", "dense_reward"), ("collector", "traj_ids"), ("next", "done")} <= stored
+    assert not stored & {"loc", "scale", ("next", "episode_reward"), ("next", "delayed_reward_sum")}
 
 
 def test_presets_fill_the_differences_between_paper_and_released_code():

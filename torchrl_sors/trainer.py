@@ -46,6 +46,13 @@ from torchrl_sors.reward_relabel import RewardRelabel
 __all__ = ["Trainer", "NonFiniteError"]
 
 REWARD_KEY = {Algo.sors: "learned_reward", Algo.sac: "reward", Algo.sac_dense: "dense_reward"}
+# Policy outputs and the transforms' running state: no update reads them from the buffer, and
+# leaving them out makes every sample gather ~1/3 less (SAC batches and 80k-row pair batches alike).
+NOT_STORED = tuple(
+    (*prefix, key)
+    for prefix in ((), ("next",))
+    for key in ("episode_reward", "episode_dense_reward", "delayed_reward_sum", "delayed_reward_steps")
+) + ("loc", "scale")
 
 
 class NonFiniteError(FloatingPointError):
@@ -148,7 +155,7 @@ class Trainer:
             for batch in collector:
                 before, self.env_steps = self.env_steps, self.env_steps + batch.numel()
                 with timeit("replay_extend"), self._buffer_lock:
-                    self.sac_rb.extend(batch.reshape(-1))
+                    self.sac_rb.extend(batch.reshape(-1).exclude(*NOT_STORED))
                     pairs_ready = self.sors and self.pairs.ready
                 self._record_episodes(batch)
                 learning = self.env_steps >= cfg.warmup_steps
