@@ -102,6 +102,11 @@ def test_background_thread_gets_the_denormal_setting(flush):
     learner = RewardLearner(
         learner.loss, learner.optimizer, pair_samples(0), steps=1, concurrent=True, flush_denormal=flush
     )
+    learner.submit()  # starts the background thread
+    learner.collect()
     tiny = learner._executor.submit(lambda: (torch.tensor([1e-39]) * 1.0).item()).result()
     assert (tiny == 0.0) == flush  # 1e-39 is an fp32 denormal: flushed to zero, or kept
+    learner.close()
+    learner.submit()  # a closed learner starts a new thread
+    assert learner.collect()["steps"] == 1
     learner.close()

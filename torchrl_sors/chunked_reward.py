@@ -11,8 +11,9 @@ cache, and differentiates the tanh MLP by hand (dz = dh * (1 - h**2), dW = h_pre
 hand because neither TorchRL nor PyTorch fuses an MLP's elementwise work into its matmuls on CPU
 (``torch.compile`` gave no gain here; see benchmarks/README.md).
 
-With ``precision="bf16"`` the matrix products take bf16 inputs (the CPU's bf16 matrix units) while
-tanh, its derivative and every gradient accumulation stay in fp32.
+With ``precision="bf16"`` the matrix products take bf16 inputs (the CPU's bf16 matrix units) and
+the stored activations and per-chunk backward products are bf16, while tanh itself, the features
+meeting the head and the gradients' accumulation over chunks stay in fp32.
 """
 
 from __future__ import annotations

@@ -78,12 +78,8 @@ class RewardLearner:
         self.trained_net = loss.reward_network
         #: The network that relabels SAC batches: the trained one, or its last collected copy.
         self.reward_net = copy.deepcopy(self.trained_net) if concurrent else self.trained_net
-        self._executor = None
-        if concurrent:
-            init = (torch.set_flush_denormal, (flush_denormal,)) if flush_denormal is not None else (None, ())
-            self._executor = ThreadPoolExecutor(
-                1, thread_name_prefix="sors-reward", initializer=init[0], initargs=init[1]
-            )
+        self._flush_denormal = flush_denormal
+        self._executor: ThreadPoolExecutor | None = None  # started by the first concurrent submit
         self._future: Future | None = None
         self._done: dict[str, float] | None = None  # metrics of a finished round not collected yet
 
@@ -106,10 +102,18 @@ class RewardLearner:
         self.wait()
         if self._done is not None:
             raise RuntimeError("RewardLearner: collect() the finished round before submitting another.")
-        if self._executor is None:
+        if not self.concurrent:
             self._done = self._round()
-        else:
-            self._future = self._executor.submit(self._round)
+            return
+        if self._executor is None:
+            flush = self._flush_denormal
+            self._executor = ThreadPoolExecutor(
+                1,
+                thread_name_prefix="sors-reward",
+                initializer=None if flush is None else torch.set_flush_denormal,
+                initargs=() if flush is None else (flush,),
+            )
+        self._future = self._executor.submit(self._round)
 
     def wait(self) -> None:
         """Blocks until no round is in flight; a worker's exception is raised here."""
@@ -152,9 +156,10 @@ class RewardLearner:
         self._done = state.get("done")
 
     def close(self) -> None:
-        """Waits for a round in flight and stops the background thread."""
+        """Waits for a round in flight and stops the background thread (a later submit starts a new one)."""
         try:
             self.wait()
         finally:
             if self._executor is not None:
                 self._executor.shutdown(wait=True)
+                self._executor = None
