@@ -43,11 +43,11 @@ class _ChunkedEnsembleRewards(torch.autograd.Function):
             h = x[:, start : start + chunk_size].to(dtype).contiguous()
             inputs.append(h)
             layers = []
-            for w, b in zip(*low):
+            for i, (w, b) in enumerate(zip(*low)):
                 z = torch.baddbmm(b, h, w).float().tanh_()
-                h = z if dtype == torch.float32 else z.to(dtype)
+                last = i == len(weights) - 1  # the features phi stay fp32: they meet the head in fp32
+                h = z if last or dtype == torch.float32 else z.to(dtype)
                 layers.append(h)
-            layers[-1] = z  # the features phi stay fp32: they meet the head in fp32
             activations.append(layers)
             rewards[:, start : start + chunk_size] = torch.bmm(z, head[:, :num_features, None]).squeeze(-1)
         if head.shape[-1] > num_features:  # the constant bias feature

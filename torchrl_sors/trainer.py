@@ -110,7 +110,10 @@ class Trainer:
                 [{"params": decay, "weight_decay": rc.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
                 lr=rc.lr,
             )
-            if rc.concurrent:  # the background thread draws pairs from its own generator
+            # The background thread draws pairs from its own generator, set on the sampler only:
+            # `pair_rb.set_rng` would also give it to the shared storage, whose generator drives
+            # the SAC buffer's RandomSampler in the main thread.
+            if rc.concurrent:
                 self.pairs._rng = torch.Generator().manual_seed(cfg.seed + 7919)
             self.reward_learner = RewardLearner(
                 pref_loss,
