@@ -4,9 +4,10 @@
 
 Loads the latest checkpoint of a SORS run (its replay buffer and episode index), then trains three
 reward ensembles from the same initialisation on the same sequence of pairs (10 per member, 4
-members, the paper's step): plain autograd in fp32 with denormals kept (the reference), the
-chunked path in fp32 with denormals flushed (`flush_denormal=true`, the default) and the chunked
-path in bf16 (`reward.precision=bf16`). Prints for each: the mean loss over
+members, the paper's step): plain autograd in fp32 with denormals kept (the reference), then with
+denormals flushed (`flush_denormal=true`, the default) the chunked kernel in fp32, the oneDNN
+kernel in fp32 (the defaults) and the oneDNN kernel in bf16 (`reward.precision=bf16`), and the
+chunked kernel in bf16. Prints for each: the mean loss over
 the last 50 steps, the pair accuracy on 500 fixed pairs, the Kendall tau of learned vs true return
 over the 50 newest episodes, and ms per SGD step.
 """
@@ -27,6 +28,7 @@ from torchrl_sors.checkpoint import latest_checkpoint, load_checkpoint
 from torchrl_sors.config import TrainConfig, apply_preset
 from torchrl_sors.diagnostics import kendall_tau
 from torchrl_sors.envs import make_env
+from torchrl_sors.heap import keep_freed_memory
 
 
 def main() -> None:
@@ -36,6 +38,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    keep_freed_memory()  # as the trainer's default
     cfg = apply_preset(OmegaConf.to_object(OmegaConf.merge(TrainConfig, OmegaConf.load(args.run_dir / "config.yaml"))))
     state = load_checkpoint(latest_checkpoint(args.run_dir / "checkpoints"))
     storage = LazyTensorStorage(cfg.buffer_size)
@@ -53,15 +56,17 @@ def main() -> None:
     print(f"{args.run_dir}: {train.num_episodes} episodes, {len(storage)} steps; {args.steps} SGD steps each")
 
     base = RewardEnsemble.from_env(make_env(cfg.env, seed=0), preset=cfg.reward.arch.value)
-    variants = [  # (name, precision, chunk_size, flush_denormal)
-        ("fp32 autograd, denormals kept", "fp32", None, False),
-        ("fp32 chunked, denormals flushed", "fp32", 1024, True),
-        ("bf16 chunked, denormals flushed", "bf16", 1024, True),
+    variants = [  # (name, precision, kernel, flush_denormal)
+        ("fp32 autograd, denormals kept", "fp32", "autograd", False),
+        ("fp32 chunked, denormals flushed", "fp32", "chunked", True),
+        ("fp32 onednn, denormals flushed", "fp32", "onednn", True),
+        ("bf16 onednn, denormals flushed", "bf16", "onednn", True),
+        ("bf16 chunked, denormals flushed", "bf16", "chunked", True),
     ]
-    for name, precision, chunk_size, flush in variants:
+    for name, precision, kernel, flush in variants:
         torch.set_flush_denormal(flush)
         net = copy.deepcopy(base)
-        loss_fn = PreferenceLoss(net, precision=precision, chunk_size=chunk_size)
+        loss_fn = PreferenceLoss(net, precision=precision, kernel=kernel)
         optim = torch.optim.AdamW(net.parameters(), lr=cfg.reward.lr, weight_decay=cfg.reward.weight_decay)
         torch.manual_seed(1)
         losses, elapsed = [], 0.0

@@ -1,11 +1,14 @@
 """Milliseconds per reward SGD step at the paper's size: 10 pairs x 2 episodes x 1000 steps x 4 members.
 
     python benchmarks/reward_update.py [--threads 1] [--repeats 10] [--in-features 23] [--chunk-sizes 256 1024]
+                                       [--heap keep|default]
 
 Each member gets its own 10 pairs (the released code), so one step runs every member over 20,000
 steps: 80,000 (s, a) rows through the ensemble, forward and backward, then AdamW. Prints one line per
-(preset, path, precision): the plain autograd path (`reward.chunk_size=null`; bf16 by autocast) and
-the chunked, hand-differentiated path at each chunk size. `in_features` defaults to HalfCheetah-v5's 17 + 6.
+(preset, path, precision): the plain autograd path (`reward.kernel=autograd`; bf16 by autocast), the
+whole-batch oneDNN path (`reward.kernel=onednn`, what `auto` picks on CPU) and the chunked path at each
+chunk size (`reward.kernel=chunked`). `in_features` defaults to HalfCheetah-v5's 17 + 6. `--heap keep`
+(default, as the trainer's `keep_freed_memory=true`) keeps freed memory mapped; `default` is glibc's.
 """
 
 from __future__ import annotations
@@ -17,6 +20,8 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_sors import PreferenceLoss, RewardEnsemble
+from torchrl_sors.heap import keep_freed_memory
+from torchrl_sors.onednn_reward import onednn_available
 
 
 def make_sample(in_features: int, *, num_pairs=10, members=4, length=1000) -> TensorDict:
@@ -55,19 +60,29 @@ def main() -> None:
     parser.add_argument("--in-features", type=int, default=23)
     parser.add_argument("--episode-steps", type=int, default=1000)
     parser.add_argument("--chunk-sizes", type=int, nargs="*", default=[256, 1024], help="chunked paths to time")
+    parser.add_argument("--heap", choices=["keep", "default"], default="keep")
     args = parser.parse_args()
+    if args.heap == "keep":
+        keep_freed_memory()
     torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)  # as the trainer's default
     torch.manual_seed(0)
     sample = make_sample(args.in_features, length=args.episode_steps)
-    print(f"threads={args.threads} rows={sample.numel()} (4 members x 20 episodes x {args.episode_steps} steps)")
+    rows = f"rows={sample.numel()} (4 members x 20 episodes x {args.episode_steps} steps)"
+    print(f"threads={args.threads} heap={args.heap} {rows}")
+    paths = [
+        ("autograd", 1),
+        *([("onednn", 1)] if onednn_available() else []),
+        *[("chunked", c) for c in args.chunk_sizes],
+    ]
     for preset in ("released", "paper"):
-        for chunk_size in (None, *args.chunk_sizes):
+        for kernel, chunk_size in paths:
             for precision in ("fp32", "bf16"):
                 net = RewardEnsemble(args.in_features, preset=preset)
-                loss_fn = PreferenceLoss(net, precision=precision, chunk_size=chunk_size)
+                loss_fn = PreferenceLoss(net, precision=precision, kernel=kernel, chunk_size=chunk_size)
                 optim = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-5)
                 ms = time_step(loss_fn, optim, sample, args.repeats)
-                path = "autograd" if chunk_size is None else f"chunk_size={chunk_size}"
+                path = f"chunk_size={chunk_size}" if kernel == "chunked" else kernel
                 print(f"preset={preset:8s} {path:15s} precision={precision}: {ms:7.1f} ms per reward SGD step")
 
 

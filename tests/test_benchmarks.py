@@ -16,8 +16,8 @@ def run(script, *args):
 def test_reward_update_benchmark_prints_every_preset_path_and_precision():
     args = ("--repeats", "1", "--episode-steps", "20", "--chunk-sizes", "8")
     lines = [line for line in run("reward_update.py", *args).splitlines() if "ms" in line]
-    assert len(lines) == 8 and {"released", "paper"} <= {line.split()[0].split("=")[1] for line in lines}
-    assert {line.split()[1] for line in lines} == {"autograd", "chunk_size=8"}
+    assert len(lines) == 12 and {"released", "paper"} <= {line.split()[0].split("=")[1] for line in lines}
+    assert {line.split()[1] for line in lines} == {"autograd", "onednn", "chunk_size=8"}
 
 
 def test_throughput_benchmark_reports_steps_and_split():

@@ -42,13 +42,13 @@ def test_bf16_chunks_close_to_fp32():
 
 
 @pytest.mark.parametrize("per_member", [False, True])
-def test_preference_loss_same_with_and_without_chunks(per_member):
+def test_preference_loss_same_chunked_and_autograd(per_member):
     torch.manual_seed(2)
     net = RewardEnsemble(5, num_members=3)
     td = tiny_batch(torch.tensor([0, 0, 0, 0, 0, 1, 1, 1, 2, 2, 2]) if per_member else None)
     results = []
-    for chunk_size in (None, 4):
-        out = PreferenceLoss(net, chunk_size=chunk_size)(td)
+    for kernel in ("autograd", "chunked"):
+        out = PreferenceLoss(net, kernel=kernel, chunk_size=4)(td)
         results.append((out, _grads(net, out["loss_preference"], 1.0)))
     (ref, ref_grads), (got, got_grads) = results
     for key in ("loss_preference", "accuracy", "return_gap"):

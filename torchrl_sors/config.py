@@ -16,6 +16,8 @@ from enum import Enum
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
+from torchrl_sors.preference_loss import KERNELS
+
 __all__ = ["Algo", "Preset", "EnvConfig", "SACConfig", "RewardConfig", "LoggerConfig", "TrainConfig", "apply_preset"]
 
 
@@ -88,7 +90,8 @@ class RewardConfig:
     discount: float | None = None  # of the predicted return; None: from the preset (released 1, paper sac.gamma)
     kendall_episodes: int = 50  # recent episodes of the Kendall-tau diagnostic
     precision: str = "fp32"  # fp32 | bf16 (input precision of the reward net's matrix products)
-    chunk_size: int | None = 1024  # rows per member per chunk of the hand-differentiated step; None: autograd
+    kernel: str = "auto"  # auto | onednn | chunked | autograd (how the reward SGD step runs; see PreferenceLoss)
+    chunk_size: int = 1024  # rows per member per chunk of kernel=chunked
     concurrent: bool = False  # reward rounds on a background thread, SAC one round staler (2-core CPUs)
 
     def __post_init__(self):
@@ -97,8 +100,9 @@ class RewardConfig:
         self.arch = None if self.arch is None else Preset(self.arch)
         _positive(self, "num_members", "update_every", "steps_per_update", "num_pairs", "lr", "kendall_episodes")
         _positive(self, "weight_decay", allow_zero=True)
-        if self.chunk_size is not None:
-            _positive(self, "chunk_size")
+        if self.kernel not in KERNELS:
+            raise ValueError(f"config: reward.kernel={self.kernel!r}; expected one of {', '.join(KERNELS)}.")
+        _positive(self, "chunk_size")
         if self.discount is not None and not 0 < self.discount <= 1:
             raise ValueError(f"config: reward.discount={self.discount} must be in (0, 1].")
 
@@ -132,6 +136,7 @@ class TrainConfig:
     device: str = "cpu"
     num_threads: int | None = None  # None: this process's cores / joblib n_jobs (halved with reward.concurrent)
     flush_denormal: bool = True  # flush fp32 denormals to zero: saturating tanh nets otherwise run ~2x slower
+    keep_freed_memory: bool = True  # glibc keeps freed blocks mapped: no page faults on each reward step's arrays
     compile: bool = False  # torch.compile the SAC losses (CUDA graphs on cuda); first-call time logged as time/compile
     resume: str | None = None  # a run directory to continue
     sac: SACConfig = field(default_factory=SACConfig)

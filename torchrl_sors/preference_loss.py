@@ -13,9 +13,13 @@ from torchrl.objectives import LossModule
 from torchrl.objectives.utils import _reduce
 
 from torchrl_sors.chunked_reward import chunked_member_rewards
+from torchrl_sors.onednn_reward import onednn_available, onednn_member_rewards
 from torchrl_sors.reward_ensemble import RewardEnsemble
 
 __all__ = ["PreferenceLoss", "episode_returns", "bradley_terry_loss"]
+
+Kernel = Literal["auto", "onednn", "chunked", "autograd"]
+KERNELS: tuple[str, ...] = ("auto", "onednn", "chunked", "autograd")
 
 
 def episode_returns(
@@ -92,11 +96,15 @@ class PreferenceLoss(LossModule):
         precision ("fp32" | "bf16"): input precision of the reward net's matrix products. "bf16"
             uses the CPU's bf16 matrix units (about 3 significant digits per product); returns and
             the loss are always summed in fp32. Defaults to "fp32".
-        chunk_size (int, optional): run the reward net through
+        kernel ("auto" | "onednn" | "chunked" | "autograd"): how the reward net runs over the
+            batch. "onednn": :func:`~torchrl_sors.onednn_reward.onednn_member_rewards`, whole-batch
+            oneDNN products with tanh fused in and a hand-written backward (CPU). "chunked":
             :func:`~torchrl_sors.chunked_reward.chunked_member_rewards`, ``chunk_size`` rows per
-            member at a time with a hand-written backward: the same values, 2-3x faster on CPU for
-            whole-episode batches. ``None`` uses plain autograd (``torch.autocast`` for bf16).
-            Defaults to 1024.
+            member at a time with a hand-written backward. "autograd": the plain module
+            (``torch.autocast`` for bf16). All three compute the same values in fp32 (to float
+            summation order). "auto" (default) takes "onednn" on a CPU whose PyTorch has it,
+            "chunked" on other CPUs and "autograd" elsewhere.
+        chunk_size (int): rows per member per chunk of the "chunked" kernel. Defaults to 1024.
         check_finite (bool): raise ``FloatingPointError`` on a non-finite loss. Defaults to True.
 
     Examples:
@@ -150,7 +158,8 @@ class PreferenceLoss(LossModule):
         num_episodes: int | None = None,
         reduction: Literal["mean", "sum", "none"] = "mean",
         precision: Literal["fp32", "bf16"] = "fp32",
-        chunk_size: int | None = 1024,
+        kernel: Kernel = "auto",
+        chunk_size: int = 1024,
         check_finite: bool = True,
     ):
         super().__init__()
@@ -168,9 +177,13 @@ class PreferenceLoss(LossModule):
         self.num_episodes = num_episodes
         self.reduction = reduction
         self.precision = precision
-        bad_chunk = isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1
-        if chunk_size is not None and bad_chunk:
-            raise ValueError(f"PreferenceLoss: chunk_size={chunk_size!r} must be a positive integer or None.")
+        if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
+            raise ValueError(f"PreferenceLoss: chunk_size={chunk_size!r} must be a positive integer.")
+        if kernel not in KERNELS:
+            raise ValueError(f"PreferenceLoss: kernel={kernel!r}; expected one of {', '.join(KERNELS)}.")
+        if kernel == "onednn" and not onednn_available(precision):
+            raise ValueError(f"PreferenceLoss: kernel='onednn' at {precision}, but this PyTorch build lacks it.")
+        self.kernel = kernel
         self.chunk_size = chunk_size
         self.check_finite = check_finite
 
@@ -186,8 +199,19 @@ class PreferenceLoss(LossModule):
     def out_keys(self):
         return ["loss_preference", "accuracy", "return_gap"]
 
+    def resolved_kernel(self, device: torch.device | str = "cpu") -> Kernel:
+        """The kernel this loss runs on ``device`` ("auto" resolved)."""
+        if self.kernel != "auto":
+            return self.kernel
+        if torch.device(device).type != "cpu":
+            return "autograd"
+        return "onednn" if onednn_available(self.precision) else "chunked"
+
     def _member_rewards(self, x: torch.Tensor) -> torch.Tensor:
-        if self.chunk_size is not None:
+        kernel = self.resolved_kernel(x.device)
+        if kernel == "onednn":
+            return onednn_member_rewards(self.reward_network, x, precision=self.precision)
+        if kernel == "chunked":
             return chunked_member_rewards(self.reward_network, x, chunk_size=self.chunk_size, precision=self.precision)
         if self.precision == "fp32":
             return self.reward_network.member_rewards(x)
@@ -199,23 +223,29 @@ class PreferenceLoss(LossModule):
         net = self.reward_network
         if member is None:
             return self._member_rewards(x)
-        # Each member runs only on its own steps: gather them into a [K, T_max] block (padding only
-        # the members' totals to the longest one, never the episodes), run, scatter back.
         num_members = net.num_members
-        order = torch.argsort(member, stable=True)
         counts = torch.bincount(member, minlength=num_members)
         if counts.numel() != num_members:
             raise ValueError(
                 f"PreferenceLoss: member_id goes up to {counts.numel() - 1}, but the ensemble has "
                 f"{num_members} members."
             )
-        starts = counts.cumsum(0) - counts
-        m_sorted = member[order]
-        pos = torch.arange(member.numel(), device=member.device) - starts[m_sorted]
-        padded = x.new_zeros(num_members, int(counts.max()), x.shape[-1])
-        padded[m_sorted, pos] = x[order]
-        own = self._member_rewards(padded)[m_sorted, pos]
-        return torch.empty_like(own).index_copy_(0, order, own)
+        # Each member runs only on its own steps. TrajectoryPairSampler emits them member by member;
+        # other callers' steps are sorted first (and the rewards scattered back).
+        in_order = bool((member[1:] >= member[:-1]).all())
+        order = None if in_order else torch.argsort(member, stable=True)
+        if self.resolved_kernel(x.device) == "onednn":  # takes ragged member blocks: no padding
+            rows = x if in_order else x[order]
+            own = onednn_member_rewards(net, rows, precision=self.precision, member_rows=counts.tolist())
+        else:  # gather into a [K, T_max] block (padding only the members' totals to the longest)
+            order = torch.arange(member.numel(), device=member.device) if order is None else order
+            starts = counts.cumsum(0) - counts
+            m_sorted = member[order]
+            pos = torch.arange(member.numel(), device=member.device) - starts[m_sorted]
+            padded = x.new_zeros(num_members, int(counts.max()), x.shape[-1])
+            padded[m_sorted, pos] = x[order]
+            own = self._member_rewards(padded)[m_sorted, pos]
+        return own if order is None else torch.empty_like(own).index_copy_(0, order, own)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys = self.tensor_keys

@@ -37,6 +37,7 @@ from torchrl_sors.checkpoint import (
 from torchrl_sors.config import Algo, TrainConfig, default_threads
 from torchrl_sors.diagnostics import kendall_tau
 from torchrl_sors.envs import make_env
+from torchrl_sors.heap import keep_freed_memory
 from torchrl_sors.pair_sampler import TrajectoryPairSampler
 from torchrl_sors.preference_loss import PreferenceLoss, episode_returns
 from torchrl_sors.reward_ensemble import RewardEnsemble
@@ -80,6 +81,8 @@ class Trainer:
         self.sors = cfg.algo == Algo.sors
         torch.set_num_threads(cfg.num_threads or default_threads(cfg))
         torch.set_flush_denormal(cfg.flush_denormal)  # this thread's; RewardLearner sets its own
+        if cfg.keep_freed_memory:
+            keep_freed_memory()  # process-wide
         torch.manual_seed(cfg.seed)
         device = cfg.device
         self.env = make_env(cfg.env, seed=cfg.seed, device=device)
@@ -102,7 +105,11 @@ class Trainer:
                 device
             )
             pref_loss = PreferenceLoss(
-                self.reward_net, discount=rc.discount, precision=rc.precision, chunk_size=rc.chunk_size
+                self.reward_net,
+                discount=rc.discount,
+                precision=rc.precision,
+                kernel=rc.kernel,
+                chunk_size=rc.chunk_size,
             )
             decay = [p for n, p in self.reward_net.named_parameters() if not n.endswith("bias")]
             no_decay = [p for n, p in self.reward_net.named_parameters() if n.endswith("bias")]

@@ -1,0 +1,81 @@
+import pytest
+import torch
+
+from tests.test_chunked_reward import _grads
+from tests.test_preference_loss import tiny_batch
+from torchrl_sors import PreferenceLoss, RewardEnsemble
+from torchrl_sors.onednn_reward import onednn_available, onednn_member_rewards
+
+pytestmark = pytest.mark.skipif(not onednn_available(), reason="this PyTorch build has no oneDNN linear + tanh")
+
+
+@pytest.mark.parametrize(
+    "preset, shape",
+    [("released", (4, 1000, 14)), ("paper", (700, 14))],  # per-member rows / rows shared by members
+)
+def test_fp32_equals_autograd(preset, shape):
+    torch.manual_seed(0)
+    net = RewardEnsemble(14, preset=preset)
+    x = torch.randn(shape)
+    weight = torch.randn(4, shape[-2])  # an arbitrary upstream gradient per reward
+    ref = net.member_rewards(x)
+    got = onednn_member_rewards(net, x)
+    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)
+    for g, r in zip(_grads(net, got, weight), _grads(net, ref, weight)):  # float summation order only
+        assert ((g - r).norm() / r.norm()).item() < 1e-5
+
+
+@pytest.mark.skipif(not onednn_available("bf16"), reason="no oneDNN bf16 on this CPU")
+def test_bf16_close_to_fp32():
+    torch.manual_seed(0)
+    net = RewardEnsemble(23)
+    x = torch.randn(4, 2000, 23)
+    weight = torch.randn(4, 2000)
+    ref = net.member_rewards(x)
+    got = onednn_member_rewards(net, x, precision="bf16")
+    assert got.dtype == torch.float32
+    assert ((got - ref).norm() / ref.norm()).item() < 1e-2
+    for g, r in zip(_grads(net, got, weight), _grads(net, ref, weight)):
+        assert g.dtype == torch.float32
+        assert ((g - r).norm() / r.norm()).item() < 2e-2
+
+
+@pytest.mark.parametrize(
+    "member",
+    [None, [0, 0, 0, 0, 0, 1, 1, 1, 2, 2, 2], [2, 2, 0, 0, 0, 1, 1, 1, 0, 2, 2]],  # shared, in order, shuffled
+)
+def test_every_kernel_gives_the_same_preference_loss(member):
+    torch.manual_seed(2)
+    net = RewardEnsemble(5, num_members=3)
+    td = tiny_batch(None if member is None else torch.tensor(member))
+    results = {}
+    for kernel in ("autograd", "chunked", "onednn"):
+        out = PreferenceLoss(net, kernel=kernel, chunk_size=4)(td)
+        results[kernel] = (out, _grads(net, out["loss_preference"], 1.0))
+    ref, ref_grads = results["autograd"]
+    for kernel in ("chunked", "onednn"):
+        got, got_grads = results[kernel]
+        for key in ("loss_preference", "accuracy", "return_gap"):
+            torch.testing.assert_close(got[key], ref[key])
+        for g, r in zip(got_grads, ref_grads):
+            torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-7)
+
+
+def test_auto_kernel_is_onednn_on_cpu_and_autograd_elsewhere():
+    loss = PreferenceLoss(RewardEnsemble(5))
+    assert loss.kernel == "auto"
+    assert loss.resolved_kernel("cpu") == "onednn"
+    assert loss.resolved_kernel("cuda") == "autograd"
+    assert PreferenceLoss(RewardEnsemble(5), kernel="chunked").resolved_kernel("cpu") == "chunked"
+
+
+def test_bad_arguments_are_named():
+    net = RewardEnsemble(5)
+    with pytest.raises(ValueError, match="precision='fp16'"):
+        onednn_member_rewards(net, torch.randn(3, 5), precision="fp16")
+    with pytest.raises(ValueError, match="6 features, expected 5"):
+        onednn_member_rewards(net, torch.randn(3, 6))
+    with pytest.raises(ValueError, match="kernel='triton'"):
+        PreferenceLoss(net, kernel="triton")
+    with pytest.raises(ValueError, match="meta; oneDNN runs on cpu only"):
+        onednn_member_rewards(net, torch.randn(3, 5, device="meta"))
