@@ -12,8 +12,9 @@ hence the hand-written backward (dz = dh * (1 - h**2), dW = h_prev^T dz) on top 
 
 Precision: in fp32 rewards and gradients equal autograd's up to float summation order. In bf16
 the inputs, every tanh output and every backward product are bf16 (fp32 accumulation inside each
-product, over all of a member's rows at once), so rewards carry about 1e-3 relative error and
-gradients about 5e-3; the parameters and their gradients handed to the optimiser stay fp32.
+product, over all of a member's rows at once), while the features meet the head and the rewards
+are summed in fp32: rewards carry about 1e-3 relative error, gradients about 5e-3, and the
+parameters and gradients that the optimiser sees stay fp32.
 
 The whole-batch activations are 5 MB arrays per member and layer in bf16; their first touch
 costs page faults unless freed memory is kept by the allocator (see :mod:`torchrl_sors.heap`).
@@ -78,20 +79,18 @@ class _OneDNNEnsembleRewards(torch.autograd.Function):
             x1[offset : offset + end - start, :-1] = x[start:end]
         weights_t = [torch.cat([weights[0], biases[0]], dim=1).mT, *(w.mT for w in weights[1:])]  # [K, out, in]
         low = [w.to(dtype).contiguous() for w in weights_t]
-        bias_t = [None, *(b.reshape(num_members, -1) for b in biases[1:])]
-        # the last layer and the head run in fp32 even in bf16: the features and rewards keep 24 bits
-        last_w, last_b = weights_t[-1].contiguous(), bias_t[-1]
+        bias_t = [None, *(b.reshape(num_members, -1).to(dtype) for b in biases[1:])]
         head_w = head[:, :num_features, None]
         rewards = x.new_empty(x.shape[0])
         activations = []  # per member: its input, then every layer's tanh output
         for k, ((start, end), offset, rows) in enumerate(zip(bounds, offsets, padded)):
             h = x1[offset : offset + rows]
             layers = [h]
-            for w, b in zip(low[:-1], bias_t[:-1]):  # one oneDNN call per member and layer: 2-D weights
-                h = _linear_tanh(h, w[k], None if b is None else b[k].to(dtype))
+            for w, b in zip(low, bias_t):  # one oneDNN call per member and layer: 2-D weights
+                h = _linear_tanh(h, w[k], None if b is None else b[k])
                 layers.append(h)
-            phi = _linear_tanh(h.float(), last_w[k], last_b[k])
-            layers.append(phi)
+            # the features (4 by default) meet the head in fp32: rewards are not rounded to bf16
+            phi = layers[-1] = h.float()
             activations.append(layers)
             rewards[start:end] = (phi[: end - start] @ head_w[k]).squeeze(-1)
             if head.shape[-1] > num_features:  # the constant bias feature
