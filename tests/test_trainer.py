@@ -56,6 +56,19 @@ def test_sors_schedule_counts(tmp_path):
     assert not stored & {"loc", "scale", ("next", "episode_reward"), ("next", "delayed_reward_sum")}
 
 
+def test_pair_samples_hold_what_the_pair_buffer_gives_for_the_keys_the_loss_reads(tmp_path):
+    trainer = Trainer(tiny_config(), tmp_path)
+    trainer.train()
+    torch.manual_seed(3)
+    full = trainer.pair_rb.sample()
+    torch.manual_seed(3)
+    lean = trainer._sample_pairs()
+    assert set(lean.keys()) == {"observation", "action", "episode_id", "episode_return", "pair_label", "member_id"}
+    for key in lean.keys():  # noqa: SIM118 (a TensorDict iterates over its keys only via keys())
+        torch.testing.assert_close(lean[key], full[key], rtol=0, atol=0)
+    assert lean.numel() == full.numel() > 0
+
+
 def test_presets_fill_the_differences_between_paper_and_released_code():
     released, paper = tiny_config(), tiny_config(preset="paper")
     assert released.sac.hidden_sizes == [256, 256] and paper.sac.hidden_sizes == [256, 256, 256]

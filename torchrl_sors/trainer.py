@@ -205,8 +205,15 @@ class Trainer:
 
     # ---- updates -------------------------------------------------------------------------------
     def _sample_pairs(self):
+        """What ``pair_rb.sample()`` returns, but gathering only the keys the preference loss reads.
+
+        A pair sample is 20 whole episodes (up to 80,000 steps); gathering every stored key of
+        them took about 16 ms on HalfCheetah, a tenth of a reward SGD step. ``storage[:]`` is a view.
+        """
         with self._buffer_lock:
-            return self.pair_rb.sample()
+            index, info = self.pairs.sample(self.storage, self.pair_rb.batch_size)
+            steps = self.storage[:].select(*self.reward_net.in_keys)[index]
+        return steps.update(info)
 
     def _update_reward(self) -> None:
         """One reward round. Concurrent: collect the round started at the last reward update (SAC
