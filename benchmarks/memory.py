@@ -5,7 +5,9 @@
 Each mode runs in its own subprocess: it builds the trainer's storage (one LazyTensorStorage shared
 by the SAC buffer and, for SORS, the pair buffer), fills it with real Humanoid-v5 steps from the
 project's env stack (a 1000-step random rollout, repeated with fresh trajectory ids), draws SAC
-batches and, for SORS, reward-update samples, and reports its peak resident memory.
+batches and, for SORS, runs 10 reward SGD steps on pair samples (the trainer's default kernel),
+and reports its peak resident memory. Both modes keep freed memory mapped, as the trainer does
+(`keep_freed_memory=true`).
 """
 
 from __future__ import annotations
@@ -21,9 +23,12 @@ import torch
 def fill_and_measure(mode: str, steps: int) -> None:
     from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-    from torchrl_sors import TrajectoryPairSampler
+    from torchrl_sors import PreferenceLoss, RewardEnsemble, TrajectoryPairSampler
     from torchrl_sors.config import EnvConfig
     from torchrl_sors.envs import make_env
+    from torchrl_sors.heap import keep_freed_memory
+
+    keep_freed_memory()
 
     env = make_env(EnvConfig(name="humanoid", id="Humanoid-v5"), seed=0)
     chunk = env.rollout(1000, break_when_any_done=False)
@@ -42,8 +47,14 @@ def fill_and_measure(mode: str, steps: int) -> None:
     for _ in range(50):
         sac_rb.sample()
     if mode == "sors":
+        net = RewardEnsemble.from_env(env)
+        loss_fn = PreferenceLoss(net)
+        optim = torch.optim.AdamW(net.parameters())
         for _ in range(10):
-            pair_rb.sample()
+            loss = loss_fn(pair_rb.sample())["loss_preference"]
+            optim.zero_grad()
+            loss.backward()
+            optim.step()
     peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     extra = f"({pairs.num_episodes} episodes indexed)" if mode == "sors" else ""
     print(f"{mode} {peak_mib:.0f} {extra}")
