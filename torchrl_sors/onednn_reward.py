@@ -120,7 +120,9 @@ class _OneDNNEnsembleRewards(torch.autograd.Function):
             dz = torch.ops.aten.tanh_backward(g @ head_w[k], phi).to(dtype)
             for i in range(len(weights_t) - 1, -1, -1):
                 below = layers[i]
-                grad_w[i][k] = dz.mT @ below  # the [out, in] product: the faster layout for narrow layers
+                # the product with the narrow side (the input's few features, the 4 outputs) as N was
+                # the faster layout in both cases (measured: the first layer ~5 ms less per step)
+                grad_w[i][k] = (below.mT @ dz).mT if i == 0 else dz.mT @ below
                 if i > 0:
                     grad_b[i - 1][k] = ones[:, : dz.shape[0]] @ dz
                     dz = torch.ops.aten.tanh_backward(dz @ weights_t[i][k], below)
