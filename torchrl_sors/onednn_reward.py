@@ -120,7 +120,7 @@ class _OneDNNEnsembleRewards(torch.autograd.Function):
             dz = torch.ops.aten.tanh_backward(g @ head_w[k], phi).to(dtype)
             for i in range(len(weights_t) - 1, -1, -1):
                 below = layers[i]
-                # the product with the narrow side (the input's few features, the 4 outputs) as N was
+                # the product with the narrow side (the input's few features, the 4 outputs) as its rows was
                 # the faster layout in both cases (measured: the first layer ~5 ms less per step)
                 grad_w[i][k] = (below.mT @ dz).mT if i == 0 else dz.mT @ below
                 if i > 0:
