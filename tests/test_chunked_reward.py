@@ -12,33 +12,45 @@ def _grads(net, rewards, weight):
     return [p.grad.clone() for p in net.parameters()]
 
 
-@pytest.mark.parametrize(
-    "preset, shape",
-    [("released", (4, 1000, 14)), ("paper", (700, 14))],  # per-member rows / rows shared by members
-)
-def test_fp32_chunks_equal_autograd(preset, shape):
+def check_equals_autograd(kernel, preset, shape):
+    """``kernel(net, x)``'s rewards and gradients equal autograd's up to float summation order."""
     torch.manual_seed(0)
     net = RewardEnsemble(14, preset=preset)
     x = torch.randn(shape)
     weight = torch.randn(4, shape[-2])  # an arbitrary upstream gradient per reward
     ref = net.member_rewards(x)
-    got = chunked_member_rewards(net, x, chunk_size=96)  # 96 does not divide the rows: a ragged last chunk
+    got = kernel(net, x)
     torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)
-    for g, r in zip(_grads(net, got, weight), _grads(net, ref, weight)):  # float summation order only
+    for g, r in zip(_grads(net, got, weight), _grads(net, ref, weight)):
         assert ((g - r).norm() / r.norm()).item() < 1e-5
 
 
-def test_bf16_chunks_close_to_fp32():
+PRESET_SHAPES = [("released", (4, 1000, 14)), ("paper", (700, 14))]  # per-member rows / rows shared by members
+
+
+@pytest.mark.parametrize("preset, shape", PRESET_SHAPES)
+def test_fp32_chunks_equal_autograd(preset, shape):
+    # 96 does not divide the rows: a ragged last chunk
+    check_equals_autograd(lambda net, x: chunked_member_rewards(net, x, chunk_size=96), preset, shape)
+
+
+def check_bf16_close_to_fp32(kernel):
+    """``kernel(net, x)`` in bf16: fp32 rewards and gradients within 1 % and 2 % of autograd's."""
     torch.manual_seed(0)
     net = RewardEnsemble(23)
     x = torch.randn(4, 2000, 23)
     weight = torch.randn(4, 2000)
     ref = net.member_rewards(x)
-    got = chunked_member_rewards(net, x, precision="bf16")
+    got = kernel(net, x)
     assert got.dtype == torch.float32
     assert ((got - ref).norm() / ref.norm()).item() < 1e-2
     for g, r in zip(_grads(net, got, weight), _grads(net, ref, weight)):
+        assert g.dtype == torch.float32
         assert ((g - r).norm() / r.norm()).item() < 2e-2
+
+
+def test_bf16_chunks_close_to_fp32():
+    check_bf16_close_to_fp32(lambda net, x: chunked_member_rewards(net, x, precision="bf16"))
 
 
 @pytest.mark.parametrize("per_member", [False, True])

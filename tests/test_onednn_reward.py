@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from tests.test_chunked_reward import _grads
+from tests.test_chunked_reward import PRESET_SHAPES, _grads, check_bf16_close_to_fp32, check_equals_autograd
 from tests.test_preference_loss import tiny_batch
 from torchrl_sors import PreferenceLoss, RewardEnsemble
 from torchrl_sors.onednn_reward import onednn_available, onednn_member_rewards
@@ -9,35 +9,14 @@ from torchrl_sors.onednn_reward import onednn_available, onednn_member_rewards
 pytestmark = pytest.mark.skipif(not onednn_available(), reason="this PyTorch build has no oneDNN linear + tanh")
 
 
-@pytest.mark.parametrize(
-    "preset, shape",
-    [("released", (4, 1000, 14)), ("paper", (700, 14))],  # per-member rows / rows shared by members
-)
+@pytest.mark.parametrize("preset, shape", PRESET_SHAPES)
 def test_fp32_equals_autograd(preset, shape):
-    torch.manual_seed(0)
-    net = RewardEnsemble(14, preset=preset)
-    x = torch.randn(shape)
-    weight = torch.randn(4, shape[-2])  # an arbitrary upstream gradient per reward
-    ref = net.member_rewards(x)
-    got = onednn_member_rewards(net, x)
-    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)
-    for g, r in zip(_grads(net, got, weight), _grads(net, ref, weight)):  # float summation order only
-        assert ((g - r).norm() / r.norm()).item() < 1e-5
+    check_equals_autograd(onednn_member_rewards, preset, shape)
 
 
 @pytest.mark.skipif(not onednn_available("bf16"), reason="no oneDNN bf16 on this CPU")
 def test_bf16_close_to_fp32():
-    torch.manual_seed(0)
-    net = RewardEnsemble(23)
-    x = torch.randn(4, 2000, 23)
-    weight = torch.randn(4, 2000)
-    ref = net.member_rewards(x)
-    got = onednn_member_rewards(net, x, precision="bf16")
-    assert got.dtype == torch.float32
-    assert ((got - ref).norm() / ref.norm()).item() < 1e-2
-    for g, r in zip(_grads(net, got, weight), _grads(net, ref, weight)):
-        assert g.dtype == torch.float32
-        assert ((g - r).norm() / r.norm()).item() < 2e-2
+    check_bf16_close_to_fp32(lambda net, x: onednn_member_rewards(net, x, precision="bf16"))
 
 
 @pytest.mark.parametrize(
