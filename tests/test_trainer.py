@@ -135,3 +135,13 @@ def test_default_threads_share_the_cores_between_jobs_and_training_threads(monke
     assert config.default_threads(cfg) == 4 and config.default_threads(cfg, jobs=8) == 1
     with pytest.raises(ValueError, match="num_threads"):
         tiny_config(num_threads=0)
+
+
+def test_reward_kernel_is_validated_and_reaches_the_loss(tmp_path):
+    with pytest.raises(ValueError, match="reward.kernel='triton'; expected one of auto, onednn, chunked, autograd"):
+        RewardConfig(kernel="triton")
+    cfg = tiny_config()
+    cfg.reward.kernel, cfg.reward.chunk_size = "chunked", 64
+    trainer = Trainer(cfg, tmp_path)
+    loss = trainer.reward_learner.loss
+    assert (loss.kernel, loss.chunk_size) == ("chunked", 64)
