@@ -58,3 +58,25 @@ def test_bad_arguments_are_named():
         PreferenceLoss(net, kernel="triton")
     with pytest.raises(ValueError, match="meta; oneDNN runs on cpu only"):
         onednn_member_rewards(net, torch.randn(3, 5, device="meta"))
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_member_blocks_equal_the_dense_call_and_may_be_empty(precision):
+    if not onednn_available(precision):
+        pytest.skip(f"no oneDNN {precision}")
+    torch.manual_seed(1)
+    net = RewardEnsemble(6)
+    x = torch.randn(4, 1300, 6)  # 1300 rows: more than one fp32 backward block, and a ragged one
+    dense = onednn_member_rewards(net, x, precision=precision)
+    weight = torch.randn(4, 1300)
+    dense_grads = _grads(net, dense, weight)
+    rows = [1300, 0, 1300, 1300]  # member 1 gets no rows: its gradients are zero
+    blocks = torch.cat([x[0], x[2], x[3]])
+    own = onednn_member_rewards(net, blocks, precision=precision, member_rows=rows)
+    torch.testing.assert_close(own, torch.cat([dense[0], dense[2], dense[3]]))
+    own_grads = _grads(net, own, torch.cat([weight[0], weight[2], weight[3]]))
+    for g, d in zip(own_grads, dense_grads):
+        torch.testing.assert_close(g[[0, 2, 3]], d[[0, 2, 3]], rtol=1e-4, atol=1e-6)
+        assert (g[1] == 0).all()
+    with pytest.raises(ValueError, match="member_rows=\\[1, 2\\] must give 4 non-negative counts"):
+        onednn_member_rewards(net, blocks, member_rows=[1, 2])

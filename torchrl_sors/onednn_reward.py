@@ -39,6 +39,12 @@ _DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 #: episode lengths); with buckets the shapes repeat from step to step and hit its cache.
 ROW_BUCKET = 512
 
+#: In fp32 the backward walks each member's rows in blocks of this many (a multiple of
+#: ROW_BUCKET), so that its elementwise passes stay in the L2 cache: 143 against 165-173 ms per
+#: HalfCheetah-sized step on 1 thread. In bf16 the smaller products cost more per call than the
+#: cache saves (83 against 82 ms), so bf16 runs each member's backward whole.
+FP32_BACKWARD_ROWS = 1024
+
 
 def onednn_available(precision: Precision = "fp32") -> bool:
     """Whether this PyTorch build can run :func:`onednn_member_rewards` at ``precision`` on CPU."""
@@ -110,22 +116,26 @@ class _OneDNNEnsembleRewards(torch.autograd.Function):
         grad_b = [torch.zeros(w.shape[0], 1, w.shape[1]) for w in weights_t[1:]]
         grad_head = torch.zeros_like(head)
         ones = torch.ones(1, max(_padded(end - start) for start, end in bounds), dtype=dtype)
+        block = FP32_BACKWARD_ROWS if dtype == torch.float32 else None
         for k, ((start, end), layers) in enumerate(zip(bounds, ctx.activations)):
-            phi = layers[-1]
-            g = grad_rewards.new_zeros(phi.shape[0], 1)  # zero on the padding rows: they add nothing
-            g[: end - start, 0] = grad_rewards[start:end]
-            grad_head[k, :num_features] = (g.mT @ phi).squeeze(0)
+            g_all = grad_rewards.new_zeros(layers[-1].shape[0], 1)  # zero on the padding rows: they add nothing
+            g_all[: end - start, 0] = grad_rewards[start:end]
             if head.shape[-1] > num_features:
-                grad_head[k, num_features:] = g.sum()
-            dz = torch.ops.aten.tanh_backward(g @ head_w[k], phi).to(dtype)
-            for i in range(len(weights_t) - 1, -1, -1):
-                below = layers[i]
-                # the product with the narrow side (the input's few features, the 4 outputs) as its rows was
-                # the faster layout in both cases (measured: the first layer ~5 ms less per step)
-                grad_w[i][k] = (below.mT @ dz).mT if i == 0 else dz.mT @ below
-                if i > 0:
-                    grad_b[i - 1][k] = ones[:, : dz.shape[0]] @ dz
-                    dz = torch.ops.aten.tanh_backward(dz @ weights_t[i][k], below)
+                grad_head[k, num_features:] = g_all.sum()
+            step = block or max(g_all.shape[0], 1)
+            for first in range(0, g_all.shape[0], step):
+                rows = slice(first, first + step)
+                phi, g = layers[-1][rows], g_all[rows]
+                grad_head[k, :num_features] += (g.mT @ phi).squeeze(0)
+                dz = torch.ops.aten.tanh_backward(g @ head_w[k], phi).to(dtype)
+                for i in range(len(weights_t) - 1, -1, -1):
+                    below = layers[i][rows]
+                    # the product with the narrow side (the input's few features, the 4 outputs) as its
+                    # rows was the faster layout in both cases (measured: ~5 ms less per step for the first)
+                    grad_w[i][k] += (below.mT @ dz).mT if i == 0 else dz.mT @ below
+                    if i > 0:
+                        grad_b[i - 1][k] += ones[:, : dz.shape[0]] @ dz
+                        dz = torch.ops.aten.tanh_backward(dz @ weights_t[i][k], below)
         ctx.activations = ctx.weights_t = None  # free the activations now
         grad_w = [w.mT for w in grad_w]
         grad_w[0], grad_b0 = grad_w[0][:, :-1], grad_w[0][:, -1:]
