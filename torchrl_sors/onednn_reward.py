@@ -18,6 +18,9 @@ parameters and gradients that the optimiser sees stay fp32.
 
 The whole-batch activations are 5 MB arrays per member and layer in bf16; their first touch
 costs page faults unless freed memory is kept by the allocator (see :mod:`torchrl_sors.heap`).
+``_linear_pointwise`` is an internal op of PyTorch's oneDNN backend, not a public API:
+:func:`onednn_available` checks for it, and ``PreferenceLoss(kernel="auto")`` falls back to the
+chunked kernel where it is missing; the tests check both kernels against autograd.
 """
 
 from __future__ import annotations
