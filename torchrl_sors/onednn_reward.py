@@ -95,7 +95,10 @@ class _OneDNNEnsembleRewards(torch.autograd.Function):
         for k, ((start, end), offset, rows) in enumerate(zip(bounds, offsets, padded)):
             h = x1[offset : offset + rows]
             layers = [h]
-            for w, b in zip(low, bias_t):  # one oneDNN call per member and layer: 2-D weights
+            # A Python loop over the members (4 iterations of whole-batch, millisecond-long products):
+            # the fused op takes 2-D weights only, and the batched-matmul kernels that avoid the loop
+            # (chunked, autograd) measured slower (bf16: 121 and 146 ms against 77 per step).
+            for w, b in zip(low, bias_t):
                 h = _linear_tanh(h, w[k], None if b is None else b[k])
                 layers.append(h)
             # the features (4 by default) meet the head in fp32: rewards are not rounded to bf16
