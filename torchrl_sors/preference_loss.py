@@ -238,12 +238,11 @@ class PreferenceLoss(LossModule):
             rows = x if in_order else x[order]
             own = onednn_member_rewards(net, rows, precision=self.precision, member_rows=counts.tolist())
         else:  # gather into a [K, T_max] block (padding only the members' totals to the longest)
-            order = torch.arange(member.numel(), device=member.device) if order is None else order
+            rows, m_sorted = (x, member) if in_order else (x[order], member[order])
             starts = counts.cumsum(0) - counts
-            m_sorted = member[order]
             pos = torch.arange(member.numel(), device=member.device) - starts[m_sorted]
             padded = x.new_zeros(num_members, int(counts.max()), x.shape[-1])
-            padded[m_sorted, pos] = x[order]
+            padded[m_sorted, pos] = rows
             own = self._member_rewards(padded)[m_sorted, pos]
         return own if order is None else torch.empty_like(own).index_copy_(0, order, own)
 

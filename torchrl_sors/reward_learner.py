@@ -28,7 +28,7 @@ class RewardLearner:
     number of steps, whole episodes.
 
     ``sample`` must be safe to call from the background thread while the trainer keeps writing to
-    the buffer: the trainer wraps ``pair_rb.sample`` and ``rb.extend`` in one lock.
+    the buffer: the trainer holds one lock around its pair draws and its buffer writes.
 
     Args:
         loss (PreferenceLoss): the loss; its ``reward_network`` is the one trained.
