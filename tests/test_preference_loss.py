@@ -117,31 +117,69 @@ def _pair_buffer(frames, seed, *, num_pairs, num_members=None):
     return sampler, pair_rb
 
 
+def _pair_accuracy(predicted, returns):
+    """Share of all pairs of distinct-return episodes that `predicted` orders like `returns` (a tie: half)."""
+    i, j = torch.triu_indices(returns.numel(), returns.numel(), 1)
+    agree = torch.sign(predicted[i] - predicted[j]) * torch.sign(returns[i] - returns[j])
+    decided = returns[i] != returns[j]
+    return float(((agree > 0).double() + 0.5 * (agree == 0).double())[decided].mean())
+
+
+def _predicted_returns(net, steps, episode_id):
+    with torch.no_grad():
+        rewards = net.reward(net.inputs(steps)).reshape(-1)
+    return episode_returns(rewards, episode_id, int(episode_id.max()) + 1).double()
+
+
+# Held-out accuracy must beat every constant-per-step reward (whose return c * length orders
+# the episodes by length or against it) and the untrained net by this much. Measured over seeds
+# 0-8 on random-policy Hopper: length order 0.79-0.85, trained 0.955-0.975 (fp32 and bf16).
+MARGIN = 0.08
+
+
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_learns_to_rank_held_out_hopper_episodes(precision):
-    """A few hundred SGD steps on random-policy Hopper pairs order held-out episodes >= 80 %."""
+    """300 SGD steps on random-policy Hopper pairs order held-out episodes better than their length.
+
+    The return of a random-policy Hopper episode is mostly its alive bonus, so ordering by length
+    already gets ~85 % of the pairs right here; the net must learn what the steps contain.
+    """
     torch.manual_seed(0)
     train_sampler, train_rb = _pair_buffer(6000, 0, num_pairs=10, num_members=4)
-    _, test_rb = _pair_buffer(3000, 1, num_pairs=200)
-    assert train_sampler.num_episodes > 50
-    from torchrl.envs import GymEnv
+    test_sampler, test_rb = _pair_buffer(3000, 1, num_pairs=1)
+    assert train_sampler.num_episodes > 50 and test_sampler.num_episodes > 50
+    # every pair of the held-out episodes (~9000), not a random draw of them
+    index, episode_id, returns = test_sampler.latest_episodes(test_sampler.num_episodes)
+    steps, returns = test_rb.storage[index], returns.double()
+    length_order = _pair_accuracy(torch.bincount(episode_id).double(), returns)
 
-    obs_dim = GymEnv("Hopper-v5").observation_spec["observation"].shape[-1]
+    obs_dim = steps["observation"].shape[-1]
     net = RewardEnsemble(obs_dim + 3)
+    before = _pair_accuracy(_predicted_returns(net, steps, episode_id), returns)
     loss_fn = PreferenceLoss(net, precision=precision)
     optim = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-5)
-    evaluate = PreferenceLoss(net)
-    with torch.no_grad():
-        before = evaluate(test_rb.sample())["accuracy"].item()
     for _ in range(300):
         loss = loss_fn(train_rb.sample())["loss_preference"]
         optim.zero_grad()
         loss.backward()
         optim.step()
+    after = _pair_accuracy(_predicted_returns(net, steps, episode_id), returns)
+
+    # the bar rejects a constant reward per step: the trained net with its input weights zeroed
+    constant = RewardEnsemble(obs_dim + 3)
+    constant.load_state_dict(net.state_dict())
     with torch.no_grad():
-        after = evaluate(test_rb.sample())["accuracy"].item()
-    print(f"{precision}: held-out pair accuracy {before:.3f} before, {after:.3f} after 300 SGD steps")
-    assert after >= 0.8, (before, after)
+        constant.layers[0].weight.zero_()
+    flat = _pair_accuracy(_predicted_returns(constant, steps, episode_id), returns)
+    assert flat == pytest.approx(length_order) or flat == pytest.approx(1 - length_order)
+    bar = max(length_order, 1 - length_order, before) + MARGIN
+    assert flat < bar
+
+    print(
+        f"{precision}: held-out pair accuracy: length order {length_order:.3f}, untrained {before:.3f}, "
+        f"trained {after:.3f} (bar {bar:.3f}), constant per step {flat:.3f}"
+    )
+    assert after >= bar, (length_order, before, after)
 
 
 def test_bf16_matches_fp32_within_tolerance():
