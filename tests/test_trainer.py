@@ -62,7 +62,7 @@ def test_pair_samples_hold_what_the_pair_buffer_gives_for_the_keys_the_loss_read
     torch.manual_seed(3)
     full = trainer.pair_rb.sample()
     torch.manual_seed(3)
-    lean = trainer._sample_pairs()
+    lean = trainer.reward_learner.sample()
     assert set(lean.keys()) == {"observation", "action", "episode_id", "episode_return", "pair_label", "member_id"}
     for key in lean.keys():  # noqa: SIM118 (a TensorDict iterates over its keys only via keys())
         torch.testing.assert_close(lean[key], full[key], rtol=0, atol=0)

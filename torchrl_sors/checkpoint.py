@@ -23,17 +23,22 @@ class CheckpointError(RuntimeError):
 
 
 def rng_state() -> dict:
-    """torch, numpy and python RNG states, as tensors and ints only (loadable with weights_only)."""
+    """torch (and CUDA), numpy and python RNG states, as tensors and ints only (loadable with weights_only)."""
     name, keys, pos, has_gauss, gauss = np.random.get_state()
-    return {
+    state = {
         "torch": torch.get_rng_state(),
         "numpy": {"keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos), "gauss": [has_gauss, gauss]},
         "python": random.getstate(),
     }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
 
 
 def set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
     n = state["numpy"]
     np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], *n["gauss"]))
     version, internal, gauss = state["python"]

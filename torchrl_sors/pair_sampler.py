@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import os
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, unravel_key
 from torchrl.data.replay_buffers import Sampler, Storage
 
 __all__ = ["TrajectoryPairSampler"]
@@ -26,18 +27,26 @@ class _OpenEpisode:
 
 
 def _read(storage: Storage, index: torch.Tensor, keys: list) -> TensorDictBase:
-    """Reads only ``keys`` of the rows ``index`` (not every stored entry)."""
+    """Reads only ``keys`` of the rows ``index`` (not every stored entry), on the CPU."""
     data = getattr(storage, "_storage", None)  # the TensorDict of Lazy(Tensor|Memmap)Storage
     try:
         if isinstance(data, TensorDictBase):
-            return data.select(*keys)[index]
-        return storage[index].select(*keys)
+            return data.select(*keys)[index].to("cpu")
+        return storage[index].select(*keys).to("cpu")
     except KeyError as err:
         raise KeyError(
             f"TrajectoryPairSampler needs the entries {keys} in the stored data ({err}). Trajectory "
             "ids come from a Collector (track_traj_ids=True, the default) or can be written by hand; "
             "set traj_key=/done_key=/reward_key= if yours are named otherwise."
         ) from None
+
+
+def _stores(storage: Storage, key: NestedKey) -> bool:
+    """Whether the (already written) storage holds the entry ``key``."""
+    data = getattr(storage, "_storage", None)
+    if isinstance(data, TensorDictBase):
+        return unravel_key(key) in data.keys(True, True)
+    return False
 
 
 class TrajectoryPairSampler(Sampler):
@@ -64,8 +73,23 @@ class TrajectoryPairSampler(Sampler):
     that owns it, so an episode that loses a step to the circular overwrite is dropped: an
     incomplete or partly overwritten episode is never sampled. Cost is proportional to the rows
     written (and, per sample, to the steps drawn), never a rescan of the storage. Steps of one
-    trajectory must be written in time order, and a trajectory id must not be reused while its
-    episode is unfinished.
+    trajectory must be written in time order. The bookkeeping lives on the CPU whatever the
+    storage's device; samples come back on the storage's device.
+
+    **Episode starts.** A new collector numbers its trajectories from 0 again, so an id can come
+    back while an episode under it is still open. When the storage holds ``start_key`` (the
+    ``"step_count"`` of TorchRL's ``StepCounter``, 0 on an episode's first step; or a boolean such
+    as ``InitTracker``'s ``"is_init"``), a step that starts an episode closes any open episode under
+    its id for good (it is never sampled), and an episode whose first step was never seen is
+    never complete. Without that entry, call :meth:`drop_open_episodes` whenever the collector or
+    env is replaced (the trainer does so at every ``train()``).
+
+    **Threads.** :attr:`lock` (a re-entrant lock) guards the bookkeeping: :meth:`mark_update`,
+    :meth:`sample`, :meth:`state_dict` and :meth:`load_state_dict` take it, and saving never changes
+    the sampler. For pairs drawn on one thread while another writes, a write must not overwrite
+    rows between a draw and its gather: draw with :meth:`sample_pairs` (draw and gather under the
+    lock) and write under it, ``with sampler.lock: rb.extend(data)``, or call
+    :meth:`share_lock` once so that the buffers take it themselves in ``extend`` and ``sample``.
 
     **Layout of a sample** (flat, ``[T]`` with ``T`` the total number of real steps; no padding):
     ``num_members`` blocks (one if ``num_members=None``), each of ``num_pairs`` pairs, each of two
@@ -84,9 +108,16 @@ class TrajectoryPairSampler(Sampler):
         num_pairs (int): pairs per sample (per member). Defaults to 10, the paper's.
         num_members (int, optional): draw one independent set of pairs per ensemble member (the
             authors' code). ``None``: one set shared by all members. Defaults to ``None``.
-        discount (float): discount of the sparse return used for the label. Defaults to 1.0.
+        discount (float): discount of the sparse return used for the label: 1 in the authors'
+            code; the paper orders trajectories by their discounted return (Sec. III, Eq. 1), so
+            ``preset=paper`` uses ``sac.gamma`` here and in :class:`~torchrl_sors.PreferenceLoss`.
+            Defaults to 1.0.
+        generator (torch.Generator, optional): the generator of the pair draws; ``None`` uses
+            torch's global one. Kept in :meth:`state_dict`. Defaults to ``None``.
         traj_key / done_key / reward_key (NestedKey): stored entries of the trajectory id, the
             episode end and the sparse (delayed) reward.
+        start_key (NestedKey, optional): stored entry that marks an episode's first step (see
+            *Episode starts*); ``None`` turns start detection off. Defaults to ``"step_count"``.
 
     Raises:
         RuntimeError: on :meth:`sample` while fewer than two complete episodes are stored; see
@@ -113,6 +144,8 @@ class TrajectoryPairSampler(Sampler):
         >>> first = sample["episode_id"] % 2 == 0      # steps of each pair's first episode
         >>> bool(((sample["episode_return"][first] == 3.0) == (sample["pair_label"][first] == 1.0)).all())
         True
+        >>> sampler.sample_pairs(storage, keys=[("next", "reward")]).batch_size   # thread-safe draw
+        torch.Size([15])
     """
 
     def __init__(
@@ -121,9 +154,11 @@ class TrajectoryPairSampler(Sampler):
         num_pairs: int = 10,
         num_members: int | None = None,
         discount: float = 1.0,
+        generator: torch.Generator | None = None,
         traj_key: NestedKey = ("collector", "traj_ids"),
         done_key: NestedKey = ("next", "done"),
         reward_key: NestedKey = ("next", "reward"),
+        start_key: NestedKey | None = "step_count",
     ):
         if isinstance(num_pairs, bool) or not isinstance(num_pairs, int) or num_pairs < 1:
             raise ValueError(f"TrajectoryPairSampler: num_pairs={num_pairs!r} must be a positive integer.")
@@ -136,14 +171,42 @@ class TrajectoryPairSampler(Sampler):
         self.num_pairs = num_pairs
         self.num_members = num_members
         self.discount = float(discount)
-        self.traj_key, self.done_key, self.reward_key = traj_key, done_key, reward_key
+        self.generator = generator
+        self.traj_key, self.done_key, self.reward_key, self.start_key = traj_key, done_key, reward_key, start_key
+        #: Guards the bookkeeping; see *Threads* in the class docstring.
+        self.lock = threading.RLock()
         self._empty()
+
+    @property
+    def generator(self) -> torch.Generator | None:
+        """The generator of the pair draws (TorchRL's ``Sampler._rng``, which ``rb.set_rng`` sets)."""
+        return self._rng
+
+    @generator.setter
+    def generator(self, value: torch.Generator | None) -> None:
+        if value is not None and not isinstance(value, torch.Generator):
+            raise TypeError(f"TrajectoryPairSampler: generator={value!r} must be a torch.Generator or None.")
+        self._rng = value
+
+    def share_lock(self, *buffers) -> None:
+        """Makes each replay buffer take :attr:`lock` in its own ``extend`` and ``sample``.
+
+        For pipelines that write on one thread and draw pairs on another: every write to the
+        shared storage then excludes every pair draw and gather. TorchRL has no public way to give
+        a buffer a lock, so this replaces the buffer's ``_replay_lock`` (a ``threading.RLock``
+        that its ``extend``, ``sample`` and ``state_dict`` already take).
+        """
+        for rb in buffers:
+            if not hasattr(rb, "_replay_lock"):
+                raise TypeError(f"TrajectoryPairSampler.share_lock: {type(rb).__name__} is not a TorchRL ReplayBuffer.")
+            rb._replay_lock = self.lock
 
     # ---- bookkeeping ---------------------------------------------------------------------------
     def _empty(self) -> None:
         self._slot_uid: torch.Tensor | None = None  # [max_size] uid of the episode owning a slot
         self._open: dict[int, _OpenEpisode] = {}
         self._next_uid = 0
+        self._reads_start: bool | None = None  # whether start_key is stored (known after the first write)
         # complete episodes: rows 0..n-1 of these tensors; their slots are _flat[offset:offset+len]
         self._n = 0
         self._ep_uid = torch.empty(0, dtype=torch.int64)
@@ -158,7 +221,8 @@ class TrajectoryPairSampler(Sampler):
     @property
     def num_episodes(self) -> int:
         """Number of complete, intact episodes that can be sampled."""
-        return int(self._ep_alive[: self._n].sum())
+        with self.lock:
+            return int(self._ep_alive[: self._n].sum())
 
     @property
     def ready(self) -> bool:
@@ -173,16 +237,24 @@ class TrajectoryPairSampler(Sampler):
             raise RuntimeError("TrajectoryPairSampler.mark_update needs the storage that was written.")
         if getattr(storage, "ndim", 1) != 1:
             raise ValueError(f"TrajectoryPairSampler needs a storage with ndim=1, got ndim={storage.ndim}.")
-        index = torch.as_tensor(index, dtype=torch.int64).reshape(-1)
+        # The write index lives on the storage's device; the bookkeeping on the CPU.
+        index = torch.as_tensor(index).to("cpu", torch.int64).reshape(-1)
+        with self.lock:
+            self._mark(index, storage)
+
+    def _mark(self, index: torch.Tensor, storage: Storage) -> None:
         if self._slot_uid is None:
             self._slot_uid = torch.full((storage.max_size,), -1, dtype=torch.int64)
+        if self._reads_start is None:
+            self._reads_start = self.start_key is not None and _stores(storage, self.start_key)
         self._alive_rows = None
         # A write larger than the storage overwrote its own first rows: only the last max_size rows
         # are stored, and any episode it touches may have lost its start, so all are dropped.
         self_overwritten = index.numel() > storage.max_size
         if self_overwritten:
             index = index[-storage.max_size :]
-        data = _read(storage, index, [self.traj_key, self.done_key, self.reward_key])
+        keys = [self.traj_key, self.done_key, self.reward_key] + ([self.start_key] if self._reads_start else [])
+        data = _read(storage, index, keys)
         if data.ndim != 1:
             raise ValueError(
                 f"TrajectoryPairSampler: written rows have batch shape {tuple(data.batch_size)}; "
@@ -192,6 +264,10 @@ class TrajectoryPairSampler(Sampler):
         traj = data.get(self.traj_key).reshape(n)
         done = data.get(self.done_key).reshape(n, -1).any(-1)
         reward = data.get(self.reward_key).reshape(n, -1).sum(-1).to(torch.float64)
+        start = None
+        if self._reads_start:
+            start = data.get(self.start_key).reshape(n, -1)[:, 0]
+            start = start if start.dtype == torch.bool else start == 0
 
         # 1. Episodes that just lost a slot to the overwrite can never be sampled again.
         previous = self._slot_uid[index]
@@ -210,17 +286,27 @@ class TrajectoryPairSampler(Sampler):
         counts = torch.bincount(inverse, minlength=uniq.numel())
         row_uid = torch.empty(n, dtype=torch.int64)
         for traj_id, rows in zip(uniq.tolist(), order.split(counts.tolist())):
-            episode = self._open.get(traj_id)
-            if episode is None:
-                episode = self._open[traj_id] = _OpenEpisode(uid=self._next_uid)
-                self._next_uid += 1
-            episode.broken |= self_overwritten
             ends = done[rows]
+            starts = None if start is None else start[rows]
+            if starts is not None and starts[1:].any():
+                raise ValueError(
+                    f"TrajectoryPairSampler: trajectory id {traj_id} starts a new episode after its first "
+                    "step in one write; every episode needs its own trajectory id."
+                )
             if ends[:-1].any():
                 raise ValueError(
                     f"TrajectoryPairSampler: trajectory id {traj_id} has a step after its episode's end "
                     "in one write; every episode needs its own trajectory id."
                 )
+            episode = self._open.get(traj_id)
+            if episode is not None and starts is not None and starts[0]:
+                episode = None  # a stale open episode (e.g. a replaced collector): it never ends
+            if episode is None:
+                # Without its first step (start_key stored but not set), an episode is never complete.
+                episode = self._open[traj_id] = _OpenEpisode(uid=self._next_uid)
+                episode.broken = starts is not None and not bool(starts[0])
+                self._next_uid += 1
+            episode.broken |= self_overwritten
             r = reward[rows]
             if self.discount != 1.0:
                 r = r * self.discount ** torch.arange(episode.length, episode.length + r.numel(), dtype=r.dtype)
@@ -261,10 +347,14 @@ class TrajectoryPairSampler(Sampler):
             new[: self._flat_end] = self._flat[: self._flat_end]
             self._flat = new
 
-    def _compact(self) -> None:
+    def _compacted(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rows of the alive episodes and their slots, episode after episode (new tensors)."""
         alive = self._ep_alive[: self._n].nonzero().squeeze(-1)
+        return alive, self._flat[self._gather_steps(self._ep_offset[alive], self._ep_len[alive])[0]]
+
+    def _compact(self) -> None:
+        alive, self._flat = self._compacted()
         lengths = self._ep_len[alive]
-        self._flat = self._flat[self._gather_steps(self._ep_offset[alive], lengths)[0]].clone()
         self._flat_end = self._flat.numel()
         self._ep_offset[: alive.numel()] = lengths.cumsum(0) - lengths
         for name in ("_ep_uid", "_ep_len", "_ep_return", "_ep_alive"):
@@ -294,19 +384,22 @@ class TrajectoryPairSampler(Sampler):
                 f"sampler draws num_pairs={self.num_pairs} pairs; a pair buffer's batch_size counts "
                 "pairs: build it with batch_size=sampler.num_pairs."
             )
-        alive = self._alive()
-        if alive.numel() < 2:
-            raise RuntimeError(
-                f"TrajectoryPairSampler: {alive.numel()} complete episode(s) stored; pairs need at "
-                "least 2. Check `sampler.ready` before sampling."
-            )
-        num_pairs = self.num_pairs * (self.num_members or 1)
-        first = torch.randint(alive.numel(), (num_pairs,), generator=self._rng)
-        second = torch.randint(alive.numel() - 1, (num_pairs,), generator=self._rng)
-        second += second >= first  # distinct from `first`, uniform over the others
-        rows = alive[torch.stack([first, second], -1).reshape(-1)]
-        flat_pos, episode_id = self._gather_steps(self._ep_offset[rows], self._ep_len[rows])
-        returns = self._ep_return[rows].view(-1, 2)
+        with self.lock:
+            alive = self._alive()
+            if alive.numel() < 2:
+                raise RuntimeError(
+                    f"TrajectoryPairSampler: {alive.numel()} complete episode(s) stored; pairs need at "
+                    "least 2. Check `sampler.ready` before sampling."
+                )
+            num_pairs = self.num_pairs * (self.num_members or 1)
+            gen = self._rng
+            first = torch.randint(alive.numel(), (num_pairs,), generator=gen, device=gen.device if gen else "cpu")
+            second = torch.randint(alive.numel() - 1, (num_pairs,), generator=gen, device=first.device)
+            second += second >= first  # distinct from `first`, uniform over the others
+            rows = alive[torch.stack([first, second], -1).reshape(-1).cpu()]
+            flat_pos, episode_id = self._gather_steps(self._ep_offset[rows], self._ep_len[rows])
+            returns = self._ep_return[rows].view(-1, 2)
+            index = self._flat[flat_pos]
         label = torch.where(returns[:, 0] == returns[:, 1], 0.5, (returns[:, 0] > returns[:, 1]).double())
         info = {
             "episode_id": episode_id,
@@ -315,47 +408,81 @@ class TrajectoryPairSampler(Sampler):
         }
         if self.num_members is not None:
             info["member_id"] = episode_id // (2 * self.num_pairs)
-        return self._flat[flat_pos], info
+        device = getattr(storage, "device", None)
+        if isinstance(device, torch.device) and device.type != "cpu":
+            info = {key: value.to(device) for key, value in info.items()}
+        return index, info
+
+    def sample_pairs(self, storage: Storage, *, keys: list[NestedKey] | None = None) -> TensorDictBase:
+        """One sample of pairs, drawn and gathered under :attr:`lock` (safe beside writes that hold it).
+
+        What ``pair_rb.sample()`` returns (without its ``"index"`` entry and transforms), but
+        gathering only ``keys`` of each step when given (a pair sample of 20 whole 1000-step
+        episodes is 20,000 rows: gathering what the loss reads is much cheaper than every entry).
+        """
+        with self.lock:
+            index, info = self.sample(storage, self.num_pairs)
+            data = getattr(storage, "_storage", None)
+            if isinstance(data, TensorDictBase):  # select first: gathers only those entries
+                steps = (data if keys is None else data.select(*keys))[index.to(data.device or "cpu")]
+            else:
+                steps = storage[index]
+                steps = steps if keys is None else steps.select(*keys)
+        return steps.update(info)
 
     def latest_episodes(self, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The ``n`` (or fewer) most recently completed intact episodes, for diagnostics.
 
-        Returns ``(index, episode_id, returns)``: the storage rows of all their steps (episode by
-        episode, in time order), each row's episode (0 = oldest of them) and their sparse returns.
+        Returns ``(index, episode_id, returns)``, on the CPU: the storage rows of all their steps
+        (episode by episode, in time order), each row's episode (0 = oldest of them) and their
+        sparse returns. Gather the rows under :attr:`lock` if another thread writes.
         """
-        alive = self._alive()[-n:]
-        flat_pos, episode_id = self._gather_steps(self._ep_offset[alive], self._ep_len[alive])
-        return self._flat[flat_pos], episode_id, self._ep_return[alive].float()
+        with self.lock:
+            alive = self._alive()[-n:]
+            flat_pos, episode_id = self._gather_steps(self._ep_offset[alive], self._ep_len[alive])
+            return self._flat[flat_pos], episode_id, self._ep_return[alive].float()
 
     def drop_open_episodes(self) -> None:
         """Forgets the unfinished episodes: they will never be sampled.
 
-        For a restart whose env no longer continues them, e.g. a resumed run, whose new collector
-        hands out trajectory ids from 0 again.
+        Call it when the env no longer continues them: a new collector (which hands out trajectory
+        ids from 0 again), a reset env, a resumed run. The trainer calls it at every ``train()``.
         """
-        self._open.clear()
+        with self.lock:
+            self._open.clear()
 
     # ---- persistence ---------------------------------------------------------------------------
     def state_dict(self) -> dict:
-        self._compact()
-        opened = list(self._open.items())
-        no_slots = torch.empty(0, dtype=torch.int64)
-        return {
-            "slot_uid": self._slot_uid,
-            "next_uid": self._next_uid,
-            "ep_uid": self._ep_uid[: self._n].clone(),
-            "ep_len": self._ep_len[: self._n].clone(),
-            "ep_return": self._ep_return[: self._n].clone(),
-            "flat": self._flat[: self._flat_end].clone(),
-            "open_traj": torch.tensor([t for t, _ in opened], dtype=torch.int64),
-            "open_uid": torch.tensor([e.uid for _, e in opened], dtype=torch.int64),
-            "open_length": torch.tensor([e.length for _, e in opened], dtype=torch.int64),
-            "open_return": torch.tensor([e.ret for _, e in opened], dtype=torch.float64),
-            "open_broken": torch.tensor([e.broken for _, e in opened], dtype=torch.bool),
-            "open_slots": torch.cat([torch.cat(e.chunks) for _, e in opened]) if opened else no_slots,
-        }
+        """The bookkeeping (alive episodes only) and the generator's state; the sampler is unchanged."""
+        with self.lock:
+            alive, flat = self._compacted()
+            opened = list(self._open.items())
+            no_slots = torch.empty(0, dtype=torch.int64)
+            state = {
+                "slot_uid": None if self._slot_uid is None else self._slot_uid.clone(),
+                "next_uid": self._next_uid,
+                "ep_uid": self._ep_uid[alive],
+                "ep_len": self._ep_len[alive],
+                "ep_return": self._ep_return[alive],
+                "flat": flat,
+                "open_traj": torch.tensor([t for t, _ in opened], dtype=torch.int64),
+                "open_uid": torch.tensor([e.uid for _, e in opened], dtype=torch.int64),
+                "open_length": torch.tensor([e.length for _, e in opened], dtype=torch.int64),
+                "open_return": torch.tensor([e.ret for _, e in opened], dtype=torch.float64),
+                "open_broken": torch.tensor([e.broken for _, e in opened], dtype=torch.bool),
+                "open_slots": torch.cat([torch.cat(e.chunks) for _, e in opened]) if opened else no_slots,
+            }
+            if self._rng is not None:
+                state["generator"] = self._rng.get_state()
+            return state
 
     def load_state_dict(self, state_dict: dict) -> None:
+        with self.lock:
+            self._load(state_dict)
+
+    def _load(self, state_dict: dict) -> None:
+        # the bookkeeping stays on the CPU, wherever the checkpoint was mapped
+        state_dict = {k: v.cpu() if isinstance(v, torch.Tensor) else v for k, v in state_dict.items()}
         self._empty()
         self._slot_uid = None if state_dict["slot_uid"] is None else state_dict["slot_uid"].clone()
         self._next_uid = int(state_dict["next_uid"])
@@ -376,6 +503,10 @@ class TrajectoryPairSampler(Sampler):
                 broken=bool(state_dict["open_broken"][i]),
                 chunks=[slots[i]],
             )
+        if "generator" in state_dict:
+            if self._rng is None:
+                self._rng = torch.Generator()
+            self._rng.set_state(state_dict["generator"])
 
     def dumps(self, path) -> None:
         path = Path(path)

@@ -246,9 +246,29 @@ class PreferenceLoss(LossModule):
             own = self._member_rewards(padded)[m_sorted, pos]
         return own if order is None else torch.empty_like(own).index_copy_(0, order, own)
 
+    def _entry(self, tensordict: TensorDictBase, key: NestedKey, what: str) -> torch.Tensor:
+        value = tensordict.get(key, None)
+        if value is None:
+            raise KeyError(
+                f"PreferenceLoss: the sample has no {key!r} entry ({what}). TrajectoryPairSampler writes "
+                f"'episode_id' and 'pair_label' into every pair sample (pair_rb.sample() or "
+                f"sampler.sample_pairs()); name yours with loss.set_keys(...). Entries present: "
+                f"{sorted(map(str, tensordict.keys(True, True)))}."
+            )
+        return value
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys = self.tensor_keys
-        episode_id = tensordict.get(keys.episode_id).reshape(-1)
+        episode_id = self._entry(tensordict, keys.episode_id, "each step's episode").reshape(-1)
+        if episode_id.is_floating_point() or episode_id.dtype == torch.bool:
+            raise TypeError(f"PreferenceLoss: {keys.episode_id!r} must be an integer tensor, got {episode_id.dtype}.")
+        step_label = self._entry(tensordict, keys.pair_label, "each step's pair label").reshape(-1)
+        bad = ~((step_label >= 0) & (step_label <= 1))  # NaN is bad too
+        if bad.any():
+            raise ValueError(
+                f"PreferenceLoss: {keys.pair_label!r} must lie in [0, 1] (1: the pair's first episode "
+                f"preferred, 0: the second, 0.5: a tie); got {step_label[bad].unique().tolist()[:5]}."
+            )
         num_episodes = self.num_episodes if self.num_episodes is not None else int(episode_id.max()) + 1
         if num_episodes % 2:
             raise ValueError(f"PreferenceLoss: got {num_episodes} episodes; pairs need an even number.")
@@ -256,7 +276,7 @@ class PreferenceLoss(LossModule):
         member = tensordict.get(keys.member_id, None)
         rewards = self._step_rewards(x, None if member is None else member.reshape(-1))
         returns = episode_returns(rewards, episode_id, num_episodes, discount=self.discount)
-        step_label = tensordict.get(keys.pair_label).reshape(-1).to(returns.dtype)
+        step_label = step_label.to(returns.dtype)
         labels = step_label.new_zeros(num_episodes // 2).scatter_(0, episode_id // 2, step_label)
         loss = bradley_terry_loss(returns, labels)
         if self.check_finite and not torch.isfinite(loss).all():

@@ -11,7 +11,8 @@ updates; with SORS the SAC updates start after the first reward update.
 from __future__ import annotations
 
 import contextlib
-import threading
+import copy
+import functools
 import time
 import uuid
 from pathlib import Path
@@ -90,15 +91,20 @@ class Trainer:
         self.actor, self.sac_loss, self.update_loss, self.sac_optim, self.target_update = make_sac(
             self.env, cfg.sac, reward_key=REWARD_KEY[cfg.algo], device=device, compile=cfg.compile
         )
-        # One storage for SAC transitions and SORS episodes: every step is held once. Writes and
-        # pair draws share a lock, as a concurrent reward learner draws pairs from its own thread.
-        self._buffer_lock = threading.Lock()
+        # One storage for SAC transitions and SORS episodes: every step is held once.
         self.storage = LazyTensorStorage(cfg.buffer_size, device=device)
         self.sac_rb = TensorDictReplayBuffer(storage=self.storage, batch_size=cfg.sac.batch_size)
         if self.sors:
             rc = cfg.reward
+            # The labels order episodes by the same (discounted or not) return as the loss: Eq. (1).
+            # A concurrent learner draws pairs on its own thread from its own generator (set on the
+            # sampler only: `pair_rb.set_rng` would also give it to the shared storage, whose
+            # generator drives the SAC buffer's RandomSampler in the main thread).
             self.pairs = TrajectoryPairSampler(
-                num_pairs=rc.num_pairs, num_members=rc.num_members if rc.per_member_pairs else None
+                num_pairs=rc.num_pairs,
+                num_members=rc.num_members if rc.per_member_pairs else None,
+                discount=rc.discount,
+                generator=torch.Generator().manual_seed(cfg.seed + 7919) if rc.concurrent else None,
             )
             self.pair_rb = TensorDictReplayBuffer(storage=self.storage, sampler=self.pairs, batch_size=rc.num_pairs)
             self.reward_net = RewardEnsemble.from_env(self.env, preset=rc.arch.value, num_members=rc.num_members).to(
@@ -117,15 +123,14 @@ class Trainer:
                 [{"params": decay, "weight_decay": rc.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
                 lr=rc.lr,
             )
-            # The background thread draws pairs from its own generator, set on the sampler only:
-            # `pair_rb.set_rng` would also give it to the shared storage, whose generator drives
-            # the SAC buffer's RandomSampler in the main thread.
-            if rc.concurrent:
-                self.pairs._rng = torch.Generator().manual_seed(cfg.seed + 7919)
+            # Pairs are drawn and gathered under the sampler's lock, which the writes below take too:
+            # safe with the background learner. Only the keys the loss reads are gathered (a pair
+            # sample is up to 80,000 steps: all stored keys took ~16 ms on HalfCheetah).
+            sample_pairs = functools.partial(self.pairs.sample_pairs, self.storage, keys=self.reward_net.in_keys)
             self.reward_learner = RewardLearner(
                 pref_loss,
                 reward_optim,
-                self._sample_pairs,
+                sample_pairs,
                 steps=rc.steps_per_update,
                 concurrent=rc.concurrent,
                 flush_denormal=cfg.flush_denormal,
@@ -148,6 +153,8 @@ class Trainer:
     # ---- the loop ------------------------------------------------------------------------------
     def train(self) -> dict[str, float]:
         cfg = self.cfg
+        if self.sors:  # a new collector restarts the env and its trajectory ids: open episodes never end
+            self.pairs.drop_open_episodes()
         random_warmup = cfg.warmup_policy == "random" and self.env_steps < cfg.warmup_steps
         collector = Collector(
             self.env,
@@ -164,7 +171,7 @@ class Trainer:
         try:
             for batch in collector:
                 before, self.env_steps = self.env_steps, self.env_steps + batch.numel()
-                with timeit("replay_extend"), self._buffer_lock:
+                with timeit("replay_extend"), self._write_lock():
                     self.sac_rb.extend(batch.reshape(-1).exclude(*NOT_STORED))
                     pairs_ready = self.sors and self.pairs.ready
                 self._record_episodes(batch)
@@ -204,16 +211,9 @@ class Trainer:
                 self.save()
 
     # ---- updates -------------------------------------------------------------------------------
-    def _sample_pairs(self):
-        """What ``pair_rb.sample()`` returns, but gathering only the keys the preference loss reads.
-
-        A pair sample is 20 whole episodes (up to 80,000 steps); gathering every stored key of
-        them took about 16 ms on HalfCheetah, a tenth of a reward SGD step. ``storage[:]`` is a view.
-        """
-        with self._buffer_lock:
-            index, info = self.pairs.sample(self.storage, self.pair_rb.batch_size)
-            steps = self.storage[:].select(*self.reward_net.in_keys)[index]
-        return steps.update(info)
+    def _write_lock(self):
+        """The pair sampler's lock (a concurrent reward learner gathers pairs meanwhile), if any."""
+        return self.pairs.lock if self.sors else contextlib.nullcontext()
 
     def _update_reward(self) -> None:
         """One reward round. Concurrent: collect the round started at the last reward update (SAC
@@ -235,10 +235,11 @@ class Trainer:
     @torch.no_grad()
     def _reward_diagnostics(self) -> dict[str, float]:
         """Kendall tau between learned and true returns of recent episodes, and the reward's scale."""
-        with self._buffer_lock:
+        with self.pairs.lock:
             index, episode_id, _ = self.pairs.latest_episodes(self.cfg.reward.kendall_episodes)
             steps = self.storage[index]
         n = int(episode_id.max()) + 1
+        episode_id = episode_id.to(steps.device or "cpu")  # the bookkeeping is on the CPU
         learned = self.reward_net.reward(self.reward_net.inputs(steps)).reshape(-1)
         true = steps["next", "dense_reward"].reshape(-1)
         tau = kendall_tau(episode_returns(learned, episode_id, n), episode_returns(true, episode_id, n))
@@ -367,10 +368,9 @@ class Trainer:
             "replay_buffer": self.sac_rb.state_dict(),
             "rng": rng_state(),
         }
-        if self.sors:
-            state.update(pair_sampler=self.pairs.state_dict(), reward_learner=self.reward_learner.state_dict())
-            if self.pairs._rng is not None:
-                state["pair_rng"] = self.pairs._rng.get_state()
+        if self.sors:  # a round in flight draws pairs: finish it first, so the sampler's state is final
+            state["reward_learner"] = self.reward_learner.state_dict()
+            state["pair_sampler"] = self.pairs.state_dict()  # holds its generator's state
         return state
 
     def load_state(self, state: dict) -> None:
@@ -388,18 +388,35 @@ class Trainer:
         self.wall_before = state.get("wall", 0.0)
         self.sac_loss.load_state_dict(state["sac_loss"])
         self.sac_optim.load_state_dict(state["sac_optim"])
-        self.sac_rb.load_state_dict(state["replay_buffer"])
+        # Checkpoints load on the CPU; the stored transitions go back to the storage's device.
+        rb_state = dict(state["replay_buffer"])
+        rb_state["_storage"] = _to_device(rb_state["_storage"], self.storage.device)
+        self.sac_rb.load_state_dict(rb_state)
         if self.sors:
             self.pairs.load_state_dict(state["pair_sampler"])
             self.pairs.drop_open_episodes()  # the envs restart: their unfinished episodes never end
             self.reward_learner.load_state_dict(state["reward_learner"])
-            if self.pairs._rng is not None and "pair_rng" in state:
-                self.pairs._rng.set_state(state["pair_rng"])
+            if "pair_rng" in state and self.pairs.generator is not None:  # checkpoints of earlier versions
+                self.pairs.generator.set_state(state["pair_rng"])
         set_rng_state(state["rng"])
         self.env.set_seed(self.cfg.seed + self.env_steps)
 
     def save(self) -> Path:
         return save_checkpoint(self.run_dir / "checkpoints", self.env_steps, self.state_dict())
+
+
+def _to_device(state, device: torch.device):
+    """``state`` (nested dicts and lists of tensors) with every tensor on ``device``."""
+    if isinstance(state, torch.Tensor):
+        return state.to(device)
+    if isinstance(state, dict):  # a copy, keeping the type and attributes (a state dict's `_metadata`)
+        out = copy.copy(state)
+        for key, value in state.items():
+            out[key] = _to_device(value, device)
+        return out
+    if isinstance(state, (list, tuple)):
+        return type(state)(_to_device(value, device) for value in state)
+    return state
 
 
 def truncate_logs(scalars_dir: Path, step: int) -> None:
