@@ -230,3 +230,199 @@ def test_bad_arguments_and_input():
     fresh = TensorDictReplayBuffer(storage=LazyTensorStorage(10), sampler=TrajectoryPairSampler(), batch_size=10)
     with pytest.raises(ValueError, match="reshape"):  # a [B, T] batch would be stored as B items
         fresh.extend(_episodes([2, 2], [1.0, 0.0]).reshape(2, 2))
+
+
+# ---- issue 10: saving, threads, reused trajectory ids, devices, the generator ---------------------
+
+
+def _table(sampler):
+    """Every internal tensor of the episode table, cloned."""
+    names = ("_ep_uid", "_ep_len", "_ep_offset", "_ep_return", "_ep_alive", "_flat", "_slot_uid")
+    return {name: getattr(sampler, name).clone() for name in names}, (sampler._n, sampler._flat_end)
+
+
+def test_state_dict_does_not_change_the_sampler(hopper_batches):
+    """Saving ran `_compact()` and rewrote the table a background draw may be reading (issue 10.1)."""
+    storage = LazyTensorStorage(700)  # episodes die to the circular overwrite
+    sampler, sac_rb, pair_rb = buffers(storage, num_pairs=8)
+    for batch in hopper_batches:
+        sac_rb.extend(batch)
+    assert not sampler._ep_alive[: sampler._n].all(), "dead episodes in the table, so a compaction would move rows"
+    before = _table(sampler)
+    torch.manual_seed(0)
+    expected = pair_rb.sample()["index"]
+    state = sampler.state_dict()
+    after = _table(sampler)
+    for name, value in before[0].items():
+        assert torch.equal(value, after[0][name]), name
+    assert before[1] == after[1]
+    torch.manual_seed(0)
+    assert torch.equal(pair_rb.sample()["index"], expected)
+    restored = TrajectoryPairSampler(num_pairs=8)
+    restored.load_state_dict(state)
+    assert restored.num_episodes == sampler.num_episodes
+
+
+def test_pairs_drawn_on_a_thread_beside_writes_are_whole_episodes(hopper_batches):
+    """A thread drawing pairs while the main thread writes (and saves) never sees a torn episode."""
+    import threading
+
+    storage = LazyTensorStorage(600)
+    sampler, sac_rb, pair_rb = buffers(storage, num_pairs=6)
+    sampler.share_lock(sac_rb)  # the writer takes the sampler's lock in extend
+    for batch in hopper_batches[:10]:
+        sac_rb.extend(batch)
+    stop, failures, draws = threading.Event(), [], [0]
+
+    def draw():
+        try:
+            while not stop.is_set():
+                sample = sampler.sample_pairs(storage, keys=["step_count", ("next", "done"), ("collector", "traj_ids")])
+                for ep in episodes_of(sample):
+                    steps = ep["step_count"].reshape(-1)
+                    assert (steps == torch.arange(len(steps))).all()
+                    assert ep["next", "done"][-1].all() and not ep["next", "done"][:-1].any()
+                    assert (ep["collector", "traj_ids"] == ep["collector", "traj_ids"][0]).all()
+                draws[0] += 1
+        except Exception as err:  # reported in the main thread
+            failures.append(err)
+
+    thread = threading.Thread(target=draw)
+    thread.start()
+    try:
+        for _ in range(4):
+            for batch in hopper_batches:
+                sac_rb.extend(batch)
+                sampler.state_dict()
+    finally:
+        stop.set()
+        thread.join()
+    assert not failures, failures[0]
+    assert draws[0] > 0
+
+
+def test_share_lock_and_generator_are_checked():
+    sampler = TrajectoryPairSampler()
+    with pytest.raises(TypeError, match="not a TorchRL ReplayBuffer"):
+        sampler.share_lock(object())
+    with pytest.raises(TypeError, match="generator=3"):
+        TrajectoryPairSampler(generator=3)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(10))
+    sampler.share_lock(rb)
+    assert rb._replay_lock is sampler.lock
+
+
+def _only_whole_episodes(sampler, storage):
+    index, episode_id, returns = sampler.latest_episodes(10**9)
+    data = storage[index]
+    for e in range(int(episode_id.max()) + 1 if episode_id.numel() else 0):
+        ep = data[episode_id == e]
+        steps = ep["step_count"].reshape(-1)
+        assert (steps == torch.arange(len(steps))).all(), f"episode {e} is stitched: step counts {steps.tolist()}"
+        assert not ep["next", "done"][:-1].any()
+        torch.testing.assert_close(ep["next", "reward"].sum().double(), returns[e].double(), rtol=1e-5, atol=1e-4)
+    return int(episode_id.max()) + 1 if episode_id.numel() else 0
+
+
+def test_a_rebuilt_collector_never_joins_a_stale_open_episode():
+    """Trajectory ids restart at 0 with a new collector; the open episode under id 0 must not be
+    continued by the new collector's first episode (issue 10.3)."""
+    from torchrl.collectors import Collector
+
+    from tests.conftest import make_hopper
+
+    storage = LazyTensorStorage(10_000)
+    sampler, sac_rb, pair_rb = buffers(storage, num_pairs=4)
+    env = make_hopper()
+    env.set_seed(0)
+    torch.manual_seed(0)
+    for frames in (95, 300):  # the first collector stops mid-episode
+        collector = Collector(env, None, frames_per_batch=frames if frames < 100 else 50, total_frames=frames)
+        for batch in collector:
+            sac_rb.extend(batch.reshape(-1))
+        collector.shutdown()
+    traj = storage[: len(storage)]["collector", "traj_ids"]
+    assert traj[0] == 0 and (traj[95:] == 0).any(), "the second collector reused trajectory id 0"
+    assert _only_whole_episodes(sampler, storage) == sampler.num_episodes > 2
+
+
+def test_without_a_start_entry_drop_open_episodes_is_the_documented_call():
+    storage = LazyTensorStorage(100)
+    sampler, rb, pair_rb = buffers(storage, num_pairs=2)
+    rb.extend(_episodes([2, 4], [1.0, 2.0])[:4])  # episode 0 whole, episode 1 open after 2 steps
+    sampler.drop_open_episodes()  # the collector was replaced: ids restart
+    rb.extend(_episodes([3], [5.0], first_traj=1))  # a new episode under id 1
+    assert sampler.num_episodes == 2
+    sample = pair_rb.sample()
+    assert sorted(set(sample["episode_return"].tolist())) == [1.0, 5.0]
+    assert sample.numel() == 2 * (2 + 3)  # no stitched 2 + 3 step episode
+
+
+def test_a_start_in_the_middle_of_a_trajectory_in_one_write_is_refused():
+    storage = LazyTensorStorage(100)
+    sampler, rb, _ = buffers(storage, num_pairs=2)
+    steps = _episodes([4], [1.0])
+    steps["step_count"] = torch.tensor([0, 1, 0, 1])[:, None]
+    with pytest.raises(ValueError, match="trajectory id 0 starts a new episode"):
+        rb.extend(steps)
+
+
+def test_an_episode_whose_start_was_not_seen_is_never_complete():
+    storage = LazyTensorStorage(100)
+    sampler, rb, _ = buffers(storage, num_pairs=2)
+    steps = _episodes([3, 3], [1.0, 2.0])
+    steps["step_count"] = torch.tensor([0, 1, 2, 4, 5, 6])[:, None]  # episode 1 is joined mid-way
+    rb.extend(steps)
+    assert sampler.num_episodes == 1
+
+
+def test_bookkeeping_stays_on_the_cpu_and_takes_any_index_type():
+    """The write index lives on the storage's device; the bookkeeping on the CPU (issue 10.4; the
+    CUDA case itself is in test_cuda_storage_keeps_bookkeeping_on_the_cpu)."""
+    storage = LazyTensorStorage(100)
+    sampler = TrajectoryPairSampler(num_pairs=2)
+    TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=2)
+    storage.set(range(6), _episodes([3, 3], [1.0, 2.0]))  # the storage calls mark_update
+    sampler.mark_update(torch.arange(3, 6, dtype=torch.int32), storage=storage)
+    import numpy as np
+
+    sampler.mark_update(np.arange(0, 3), storage=storage)
+    assert sampler._slot_uid.device.type == "cpu" and sampler._flat.device.type == "cpu"
+    index, info = sampler.sample(storage, 2)
+    assert index.device.type == "cpu" and all(v.device == storage.device for v in info.values())
+    sampler.load_state_dict({k: v for k, v in sampler.state_dict().items()})
+    assert sampler._slot_uid.device.type == "cpu"
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_storage_keeps_bookkeeping_on_the_cpu(hopper_batches):
+    storage = LazyTensorStorage(700, device="cuda")
+    sampler, sac_rb, pair_rb = buffers(storage, num_pairs=4, num_members=2)
+    for batch in hopper_batches:
+        sac_rb.extend(batch.to("cuda"))
+    assert sampler._slot_uid.device.type == "cpu" and sampler.num_episodes > 2
+    for sample in (pair_rb.sample(), sampler.sample_pairs(storage, keys=["observation"])):
+        assert sample.device.type == "cuda" and sample["episode_id"].device.type == "cuda"
+    index, episode_id, _ = sampler.latest_episodes(5)
+    assert storage[index].device.type == "cuda"
+    restored = TrajectoryPairSampler(num_pairs=4, num_members=2)
+    restored.load_state_dict(
+        {k: v.cuda() if isinstance(v, torch.Tensor) else v for k, v in sampler.state_dict().items()}
+    )
+    assert restored._flat.device.type == "cpu"
+
+
+def test_generator_is_public_and_kept_in_the_state(hopper_batches):
+    storage = LazyTensorStorage(10_000)
+    sampler, sac_rb, pair_rb = buffers(storage, num_pairs=4, generator=torch.Generator().manual_seed(5))
+    for batch in hopper_batches[:20]:
+        sac_rb.extend(batch)
+    pair_rb.sample()
+    state = sampler.state_dict()
+    assert "generator" in state
+    expected = pair_rb.sample()["index"]
+    restored, _, restored_rb = buffers(storage, num_pairs=4)  # no generator of its own: one is made
+    restored.load_state_dict(state)
+    assert isinstance(restored.generator, torch.Generator)
+    torch.manual_seed(123)  # the global generator is not used
+    assert torch.equal(restored_rb.sample()["index"], expected)

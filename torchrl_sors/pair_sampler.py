@@ -179,14 +179,19 @@ class TrajectoryPairSampler(Sampler):
 
     @property
     def generator(self) -> torch.Generator | None:
-        """The generator of the pair draws (TorchRL's ``Sampler._rng``, which ``rb.set_rng`` sets)."""
-        return self._rng
+        """The generator of the pair draws, kept in :meth:`state_dict`.
+
+        Held apart from TorchRL's ``Sampler._rng``, which every replay buffer sets on its sampler
+        (``None`` unless the buffer was built with a generator), so that a generator given here
+        survives being put in a buffer; when this is ``None`` the buffer's generator is used.
+        """
+        return self._generator
 
     @generator.setter
     def generator(self, value: torch.Generator | None) -> None:
         if value is not None and not isinstance(value, torch.Generator):
             raise TypeError(f"TrajectoryPairSampler: generator={value!r} must be a torch.Generator or None.")
-        self._rng = value
+        self._generator = value
 
     def share_lock(self, *buffers) -> None:
         """Makes each replay buffer take :attr:`lock` in its own ``extend`` and ``sample``.
@@ -392,7 +397,7 @@ class TrajectoryPairSampler(Sampler):
                     "least 2. Check `sampler.ready` before sampling."
                 )
             num_pairs = self.num_pairs * (self.num_members or 1)
-            gen = self._rng
+            gen = self._generator if self._generator is not None else self._rng
             first = torch.randint(alive.numel(), (num_pairs,), generator=gen, device=gen.device if gen else "cpu")
             second = torch.randint(alive.numel() - 1, (num_pairs,), generator=gen, device=first.device)
             second += second >= first  # distinct from `first`, uniform over the others
@@ -472,8 +477,8 @@ class TrajectoryPairSampler(Sampler):
                 "open_broken": torch.tensor([e.broken for _, e in opened], dtype=torch.bool),
                 "open_slots": torch.cat([torch.cat(e.chunks) for _, e in opened]) if opened else no_slots,
             }
-            if self._rng is not None:
-                state["generator"] = self._rng.get_state()
+            if self._generator is not None:
+                state["generator"] = self._generator.get_state()
             return state
 
     def load_state_dict(self, state_dict: dict) -> None:
@@ -504,9 +509,9 @@ class TrajectoryPairSampler(Sampler):
                 chunks=[slots[i]],
             )
         if "generator" in state_dict:
-            if self._rng is None:
-                self._rng = torch.Generator()
-            self._rng.set_state(state_dict["generator"])
+            if self._generator is None:
+                self._generator = torch.Generator()
+            self._generator.set_state(state_dict["generator"])
 
     def dumps(self, path) -> None:
         path = Path(path)
