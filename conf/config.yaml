@@ -3,7 +3,7 @@
 # defaults are the paper's schedule with the authors' released code where the two differ.
 defaults:
   - train_schema
-  - override hydra/launcher: joblib
+  - override hydra/launcher: sors_joblib  # conf/hydra/launcher/sors_joblib.yaml: joblib, n_jobs=2
   - _self_
 
 hydra:
@@ -14,5 +14,3 @@ hydra:
     subdir: ${hydra.job.num}_${sors_run_name:_}  # the job number: sweeps over other keys never share a dir
   job:
     chdir: false
-  launcher:
-    n_jobs: 2  # one job per core of this machine; raise it on a bigger one

@@ -113,21 +113,35 @@ def test_corrupt_or_foreign_checkpoint_gives_a_clear_error(tmp_path):
     assert out.returncode != 0 and "corrupt or truncated" in out.stderr
 
 
-@pytest.mark.parametrize(
-    ("args", "message"),
-    [
-        ([], "choose an env with +env=NAME; choices: ant, halfcheetah, hopper, humanoid, swimmer, walker2d"),
-        (["+env=pong"], "env/pong"),
-        (["+env=hopper", "total_steps=-5"], "total_steps=-5"),
-        (["+env=hopper", "sac.batch_size=0"], "batch_size=0"),
-        (["+env=hopper", "algo=ppo"], "algo"),
-        (["+env=hopper", "total_steps=many"], "total_steps"),
-    ],
-)
+NO_ENV = "choose an env with +env=NAME; choices: ant, halfcheetah, hopper, humanoid, swimmer, walker2d"
+
+
+CONFIG_ERRORS = [
+    ([], NO_ENV),
+    # without +env=, whatever else is given: +experiment=smoke sets env.max_episode_steps, so the
+    # env node exists with no name (the run-dir resolver reads env.name) and no gymnasium id
+    (["+experiment=smoke"], NO_ENV),
+    (["+experiment=smoke", "env.name=hopper"], NO_ENV),
+    (["algo=sac"], NO_ENV),
+    (["seed=3"], NO_ENV),
+    (["-m", "seed=0,1"], NO_ENV),
+    (["-m", "seed=0,1", "+experiment=smoke"], NO_ENV),
+    (["+env=pong"], "env/pong"),
+    (["+env=hopper", "total_steps=-5"], "total_steps=-5"),
+    (["+env=hopper", "sac.batch_size=0"], "batch_size=0"),
+    (["+env=hopper", "algo=ppo"], "algo"),
+    (["+env=hopper", "total_steps=many"], "total_steps"),
+]
+
+
+@pytest.mark.parametrize(("args", "message"), CONFIG_ERRORS, ids=[" ".join(a) or "no args" for a, _ in CONFIG_ERRORS])
 def test_config_errors_name_the_problem(tmp_path, args, message):
     out = train(*args, cwd=tmp_path, check=False)
     assert out.returncode != 0
     assert message in out.stderr + out.stdout
+    assert "Traceback" not in out.stderr
+    if message == NO_ENV:  # our own usage error, not Hydra's
+        assert out.returncode == 2 and message in out.stderr
 
 
 def test_joblib_multirun_and_plot(tmp_path):
@@ -146,3 +160,27 @@ def test_joblib_multirun_and_plot(tmp_path):
     assert out.returncode == 0, out.stderr
     assert (tmp_path / "fig.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "n=2" in (tmp_path / "fig.md").read_text()
+
+
+def test_submitit_local_multirun(tmp_path):
+    """The scale-out path of the README: Hydra's submitit launcher, through its local executor (the
+    same plugin and config path as submitit_slurm, with local processes instead of SLURM jobs)."""
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher", reason="needs hydra-submitit-launcher (dev extra)")
+    sweep = tmp_path / "sweep"
+    args = ["-m", "seed=0,1", *SMOKE, "logger.wandb=disabled", "hydra/launcher=submitit_local"]
+    train(*args, "hydra.launcher.cpus_per_task=1", f"hydra.sweep.dir={sweep}", cwd=tmp_path, timeout=400)
+    runs = sorted(p.name for p in sweep.iterdir() if (p / "checkpoints" / "latest").exists())
+    assert runs == ["0_hopper_sors_seed0", "1_hopper_sors_seed1"]
+    for run in runs:
+        assert (sweep / run / "checkpoints" / "latest").read_text() == "step_000001500"
+        assert [s for s, _ in scalars(sweep / run, "eval/true_return")] == [0, 500, 1000, 1500]
+        # submitit_local starts both jobs at once: each takes the one core it asked for
+        assert OmegaConf.load(sweep / run / "config.yaml").num_threads == 1
+    assert list((sweep / ".submitit").glob("*/*_result.pkl"))
+
+    # the README's SLURM command line composes (the scheduler itself is not available here)
+    slurm = ["hydra/launcher=submitit_slurm", "hydra.launcher.partition=gpu", "hydra.launcher.timeout_min=4320"]
+    out = train("+env=hopper", *slurm, "hydra.launcher.cpus_per_task=2", "--cfg", "hydra", cwd=tmp_path)
+    launcher = OmegaConf.create(out.stdout).hydra.launcher
+    assert launcher._target_.endswith("SlurmLauncher")
+    assert (launcher.partition, launcher.timeout_min, launcher.cpus_per_task) == ("gpu", 4320, 2)

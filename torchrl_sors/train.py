@@ -11,6 +11,7 @@ Examples::
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 from pathlib import Path
@@ -29,9 +30,22 @@ ENV_CHOICES = sorted(p.stem for p in (Path(CONF_DIR) / "env").glob("*.yaml"))
 register_configs()
 
 
+def _env_missing(cfg: DictConfig) -> bool:
+    """No env chosen: the env node is missing, or only some of its keys were set (``+experiment=smoke``
+    sets ``env.max_episode_steps``) and its name or gymnasium id is still missing."""
+    return OmegaConf.is_missing(cfg, "env") or any(OmegaConf.is_missing(cfg.env, key) for key in ("name", "id"))
+
+
 def _run_name(sep: str, *, _root_) -> str:
-    """``hopper{sep}sors{sep}seed0``, for Hydra's run and sweep directories (a resume has no env)."""
-    env = "resumed" if OmegaConf.is_missing(_root_, "env") else _root_.env.name
+    """``hopper{sep}sors{sep}seed0``, for Hydra's run and sweep directories. Hydra resolves it before
+    ``main`` runs, so it must not fail where no env was chosen: a resume has none, and a call without
+    ``+env=`` must reach ``resolve_config`` to be told so."""
+    if not _env_missing(_root_):
+        env = _root_.env.name
+    elif _root_.resume:
+        env = "resumed"
+    else:
+        env = "noenv"  # resolve_config stops this run
     return sep.join([env, _root_.algo.value, f"seed{_root_.seed}"])
 
 
@@ -53,18 +67,37 @@ def resolve_config(cfg: DictConfig) -> tuple[TrainConfig, Path]:
         cfg = OmegaConf.merge(OmegaConf.structured(TrainConfig), OmegaConf.load(saved))
         cfg.resume = str(run_dir)
     else:
-        if OmegaConf.is_missing(cfg, "env"):
+        if _env_missing(cfg):
             _fail(f"choose an env with +env=NAME; choices: {', '.join(ENV_CHOICES)}.")
         run_dir = Path(HydraConfig.get().runtime.output_dir)
     try:
         train_cfg = apply_preset(OmegaConf.to_object(cfg))
     except ValueError as err:
         _fail(str(err))
-    if train_cfg.num_threads is None:  # one share of the cores per parallel job of a joblib multirun
-        hydra_cfg = HydraConfig.get()
-        multirun = hydra_cfg.mode == RunMode.MULTIRUN
-        train_cfg.num_threads = default_threads(train_cfg, jobs=hydra_cfg.launcher.get("n_jobs", 1) if multirun else 1)
+    if train_cfg.num_threads is None:
+        train_cfg.num_threads = default_threads(train_cfg, jobs=_parallel_jobs(HydraConfig.get()))
     return train_cfg, run_dir
+
+
+def _parallel_jobs(hydra_cfg: DictConfig) -> int:
+    """How many jobs share this process's cores, for the ``num_threads`` default.
+
+    One outside a multirun; joblib's ``n_jobs`` (as many at a time). Submitit's launchers have no
+    ``n_jobs`` but ask ``cpus_per_task`` cores per job: the cores count as ``ceil(cores /
+    cpus_per_task)`` jobs, so no job gets more threads than it asked for. That matters for
+    ``submitit_local``, which starts every job at once and confines none; under SLURM the job
+    normally sees just its own cores, which makes it one job. Without ``cpus_per_task``, one.
+    """
+    if hydra_cfg.mode != RunMode.MULTIRUN:
+        return 1
+    launcher = hydra_cfg.launcher
+    if launcher.get("n_jobs") is not None:
+        return launcher.n_jobs  # default_threads reads joblib's negative values
+    cpus = launcher.get("cpus_per_task")
+    if cpus:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        return -(-cores // cpus)
+    return 1
 
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
