@@ -145,3 +145,153 @@ def test_reward_kernel_is_validated_and_reaches_the_loss(tmp_path):
     trainer = Trainer(cfg, tmp_path)
     loss = trainer.reward_learner.loss
     assert (loss.kernel, loss.chunk_size) == ("chunked", 64)
+
+
+# ---- issue 10 ------------------------------------------------------------------------------------
+
+
+def _whole(steps) -> bool:
+    count = steps["step_count"].reshape(-1)
+    return bool((count == torch.arange(count.numel())).all() and not steps["next", "done"][:-1].any())
+
+
+def test_training_twice_never_stitches_an_open_episode_to_a_new_one(tmp_path):
+    """Each train() builds a new collector whose trajectory ids restart at 0 (issue 10.3)."""
+    cfg = tiny_config(env=EnvConfig(name="hopper", id="Hopper-v5", max_episode_steps=200))
+    cfg.total_steps, cfg.warmup_steps, cfg.buffer_size = 100, 400, 2000  # the first run only collects
+    trainer = Trainer(cfg, tmp_path)
+    trainer.train()
+    assert trainer.pairs._open, "an episode was open when the first collector stopped"
+    first_ids = set(trainer.pairs._open)
+    trainer.cfg.total_steps = 1000
+    trainer.train()
+    data = trainer.storage[: len(trainer.storage)]
+    reused = first_ids & set(data["collector", "traj_ids"][100:].tolist())
+    assert reused, "the second collector handed out an id that was open at the end of the first"
+    index, episode_id, returns = trainer.pairs.latest_episodes(10**6)
+    steps = trainer.storage[index]
+    for e in range(int(episode_id.max()) + 1):
+        assert _whole(steps[episode_id == e]), f"episode {e} of the pair sampler is not one whole episode"
+    assert trainer.pairs.num_episodes == int(episode_id.max()) + 1 > 10
+
+
+def test_paper_preset_labels_and_loss_use_the_same_discounted_return(tmp_path):
+    """Eq. (1) orders trajectories by their discounted return (paper Sec. III): labels and the
+    predicted return both use reward.discount (issue 10.5)."""
+    cfg = tiny_config(preset="paper")
+    cfg.total_steps = 600
+    trainer = Trainer(cfg, tmp_path)
+    assert trainer.pairs.discount == trainer.reward_learner.loss.discount == 0.99
+    trainer.train()
+    sample = trainer.pair_rb.sample()
+    for e in range(int(sample["episode_id"].max()) + 1):
+        ep = sample[sample["episode_id"] == e]
+        reward = ep["next", "reward"].reshape(-1).double()
+        discounted = (reward * 0.99 ** torch.arange(reward.numel(), dtype=torch.float64)).sum()
+        torch.testing.assert_close(ep["episode_return"][0].double(), discounted, rtol=1e-5, atol=1e-4)
+    released = Trainer(tiny_config(), tmp_path / "released")
+    assert released.pairs.discount == released.reward_learner.loss.discount == 1.0
+
+
+@pytest.mark.parametrize(
+    ("algo", "read"),
+    [(Algo.sors, "learned_reward"), (Algo.sac, "reward"), (Algo.sac_dense, "dense_reward")],
+)
+def test_sac_updates_read_the_reward_of_their_algo(tmp_path, algo, read):
+    """The fused SAC update (the default) must read learned_reward, reward or dense_reward; NaN in
+    the other keys must not reach it, NaN in its own key must (issue 10.10)."""
+    from torchrl_sors.fused_sac import FusedSACLoss
+
+    cfg = tiny_config(algo=algo)
+    cfg.total_steps = 600
+    trainer = Trainer(cfg, tmp_path)
+    trainer.train()
+    assert isinstance(trainer.update_loss, FusedSACLoss)
+    clean_sample = trainer.sac_rb.sample
+
+    def poisoned(keys):
+        def sample():
+            batch = clean_sample()
+            for key in keys:
+                batch["next", key] = torch.full_like(batch["next", "reward"], float("nan"))
+            return batch
+
+        return sample
+
+    others = {"learned_reward", "reward", "dense_reward"} - {read}
+    trainer.sac_rb.sample = poisoned(others)
+    before = trainer.sac_updates
+    trainer._update_sac()  # finite: the poisoned keys are not read
+    assert trainer.sac_updates == before + cfg.sac.updates_per_round
+    trainer.sac_rb.sample = poisoned([read])
+    with pytest.raises(FloatingPointError, match="non-finite SAC loss"):
+        trainer._update_sac()
+
+
+def _assert_same(a, b, path="state"):
+    if isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor) and a.dtype == b.dtype and a.shape == b.shape, path
+        assert torch.equal(a, b), path
+    elif isinstance(a, dict):
+        assert set(a) == set(b), (path, set(a) ^ set(b))
+        for key in a:
+            _assert_same(a[key], b[key], f"{path}.{key}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _assert_same(x, y, f"{path}[{i}]")
+    else:
+        assert a == b, (path, a, b)
+
+
+@pytest.mark.parametrize("concurrent", [False, True])
+def test_resume_round_trip_restores_every_piece_and_continues_identically(tmp_path, concurrent):
+    """Train, save, load into a fresh Trainer: networks, optimisers, temperature, reward ensemble,
+    sampler and RNG states are equal, and both go on equal for more updates (issue 10.11)."""
+    import shutil
+
+    from torchrl_sors.checkpoint import load_checkpoint, rng_state, set_rng_state
+
+    cfg = tiny_config()
+    cfg.reward.concurrent = concurrent
+    first = Trainer(cfg, tmp_path / "a")
+    first.train()
+    saved = load_checkpoint(latest_checkpoint(tmp_path / "a" / "checkpoints"))
+    first.pairs.drop_open_episodes()  # what a resumed run does: its env restarts
+    expected = first.state_dict()
+    shutil.copytree(tmp_path / "a" / "checkpoints", tmp_path / "b" / "checkpoints")
+    second = Trainer(cfg, tmp_path / "b")
+    _assert_same(rng_state(), saved["rng"], "rng")  # torch, numpy and python generators restored
+    got = second.state_dict()
+    for state in (expected, got):
+        state.pop("wall"), state.pop("rng")
+    _assert_same(expected, got)
+    assert torch.equal(second.sac_loss.log_alpha, first.sac_loss.log_alpha)  # the temperature
+    if concurrent:
+        assert second.pairs.generator is not None
+        assert torch.equal(second.pairs.generator.get_state(), first.pairs.generator.get_state())
+
+    rng = rng_state()
+    for trainer in (first, second):  # the same further updates from the same RNG state
+        set_rng_state(rng)
+        trainer._update_reward()
+        trainer._update_sac()
+        trainer.reward_learner.wait()
+    for name in ("sac_loss", "sac_optim", "reward_learner", "pair_sampler"):
+        _assert_same(first.state_dict()[name], second.state_dict()[name], name)
+    first.reward_learner.close(), second.reward_learner.close()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_sors_trains_and_resumes_on_cuda(tmp_path):
+    cfg = tiny_config(device="cuda")
+    trainer = Trainer(cfg, tmp_path)
+    trainer.train()
+    assert trainer.reward_updates > 0 and trainer.sac_updates > 0
+    assert trainer.storage[:1]["observation"].device.type == "cuda"
+    cfg = tiny_config(device="cuda")
+    cfg.total_steps = 1500
+    resumed = Trainer(cfg, tmp_path)
+    assert resumed.storage[:1]["observation"].device.type == "cuda"
+    resumed.train()
+    assert resumed.env_steps == 1500
