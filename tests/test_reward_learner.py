@@ -110,3 +110,38 @@ def test_background_thread_gets_the_denormal_setting(flush):
     learner.submit()  # a closed learner starts a new thread
     assert learner.collect()["steps"] == 1
     learner.close()
+
+
+def test_concurrent_learner_in_a_user_pipeline_with_the_public_lock(hopper_batches):
+    """The documented recipe, outside the trainer: sample_pairs on the learner's thread, writes
+    under the sampler's lock (share_lock), a generator of the sampler's own (issue 10.2)."""
+
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    from torchrl_sors import TrajectoryPairSampler
+
+    storage = LazyTensorStorage(900)  # episodes are overwritten while the learner draws
+    sampler = TrajectoryPairSampler(num_pairs=4, num_members=4, generator=torch.Generator().manual_seed(0))
+    sac_rb = TensorDictReplayBuffer(storage=storage, batch_size=32)
+    TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=4)
+    sampler.share_lock(sac_rb)
+    for batch in hopper_batches[:20]:
+        sac_rb.extend(batch)
+    drawn = []
+
+    def sample():
+        pairs = sampler.sample_pairs(storage, keys=["observation", "action", ("collector", "traj_ids")])
+        drawn.append(pairs)
+        return pairs
+
+    net = RewardEnsemble(11 + 3)
+    learner = make_learner(net, concurrent=True, sample=sample, steps=20)
+    learner.submit()
+    for batch in hopper_batches[20:]:
+        sac_rb.extend(batch)  # beside the round
+    assert learner.collect()["steps"] == 20
+    learner.close()
+    for pairs in drawn:  # every drawn episode is one trajectory
+        ids, traj = pairs["episode_id"], pairs["collector", "traj_ids"]
+        for e in range(int(ids.max()) + 1):
+            assert (traj[ids == e] == traj[ids == e][0]).all()

@@ -27,8 +27,13 @@ class RewardLearner:
     reward one round staler than in the plain schedule. Nothing else changes: same pairs, same
     number of steps, whole episodes.
 
-    ``sample`` must be safe to call from the background thread while the trainer keeps writing to
-    the buffer: the trainer holds one lock around its pair draws and its buffer writes.
+    With ``concurrent=True``, ``sample`` runs on the background thread while the caller keeps
+    writing to the buffer, so it must not read rows that a write replaces meanwhile. With a
+    :class:`~torchrl_sors.TrajectoryPairSampler` that takes two public pieces: sample with
+    ``functools.partial(sampler.sample_pairs, storage)`` (draw and gather under ``sampler.lock``)
+    and write under the same lock, either ``with sampler.lock: rb.extend(data)`` or once
+    ``sampler.share_lock(rb)``; give the sampler its own ``generator``, as torch's global one is
+    not meant to be shared between threads. The trainer does exactly this.
 
     Args:
         loss (PreferenceLoss): the loss; its ``reward_network`` is the one trained.
