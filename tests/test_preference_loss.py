@@ -193,3 +193,26 @@ def test_bf16_matches_fp32_within_tolerance():
         torch.testing.assert_close(got["loss_preference"], ref["loss_preference"], rtol=2e-2, atol=2e-2)
     with pytest.raises(ValueError, match="precision"):
         PreferenceLoss(net, precision="fp16")
+
+
+def test_missing_entries_and_bad_labels_get_clear_errors():
+    """A sample without episode_id raised AttributeError on None; labels outside [0, 1] passed (issue 10.7)."""
+    loss = PreferenceLoss(RewardEnsemble(5, num_members=2))
+    with pytest.raises(KeyError, match="no 'episode_id' entry.*TrajectoryPairSampler writes"):
+        loss(tiny_batch().exclude("episode_id"))
+    with pytest.raises(KeyError, match="no 'pair_label' entry"):
+        loss(tiny_batch().exclude("pair_label"))
+    for bad in (2.0, -1.0, float("nan")):
+        td = tiny_batch()
+        td["pair_label"][:3] = bad
+        with pytest.raises(ValueError, match=r"'pair_label' must lie in \[0, 1\]"):
+            loss(td)
+    td = tiny_batch()
+    td["episode_id"] = td["episode_id"].float()
+    with pytest.raises(TypeError, match="integer"):
+        loss(td)
+    renamed = tiny_batch().rename_key_("episode_id", "traj")
+    loss.set_keys(episode_id="traj")
+    with pytest.raises(KeyError, match="no 'episode_id' entry"):
+        PreferenceLoss(RewardEnsemble(5, num_members=2))(renamed)
+    assert torch.isfinite(loss(renamed)["loss_preference"])
