@@ -10,6 +10,7 @@ from torchrl_sors.trainer import NonFiniteError, Trainer
 
 def tiny_config(**overrides):
     overrides.setdefault("env", EnvConfig(name="hopper", id="Hopper-v5", max_episode_steps=200))
+    overrides.setdefault("num_threads", 1)  # Trainer sets the process's threads: keep conftest's 1
     cfg = TrainConfig(
         total_steps=1000,
         warmup_steps=500,
@@ -128,7 +129,7 @@ def test_default_threads_share_the_cores_between_jobs_and_training_threads(monke
     from torchrl_sors import config
 
     monkeypatch.setattr(config.os, "sched_getaffinity", lambda pid: set(range(8)))
-    cfg = tiny_config()
+    cfg = tiny_config(num_threads=None)
     assert cfg.num_threads is None
     assert [config.default_threads(cfg, jobs=j) for j in (1, 2, 3, -1, -2)] == [8, 4, 2, 1, 1]
     cfg.reward.concurrent = True
