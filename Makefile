@@ -39,7 +39,7 @@ format: setup
 # then the figure and table (about 80 min on a 2-core machine at the current speed).
 reproduce-hopper: setup
 	$(PY) -m torchrl_sors.train -m seed=0,1,2 algo=sors,sac,sac_dense +env=hopper total_steps=100000 \
-		reward.precision=fp32 reward.concurrent=false \
+		reward.precision=fp32 reward.concurrent=false sac.impl=fused \
 		logger.wandb=disabled logger.progress=false hydra.sweep.dir=$(HOPPER_100K)/runs \
 		'hydra.sweep.subdir=$${sors_run_name:_}'  # the committed runs' names (only env, algo, seed vary)
 	$(PY) -m torchrl_sors.plot $(HOPPER_100K)/runs --ema 0.6 --steps 25000,50000,75000,100000 \

@@ -194,25 +194,26 @@ def test_paper_preset_labels_and_loss_use_the_same_discounted_return(tmp_path):
     assert released.pairs.discount == released.reward_learner.loss.discount == 1.0
 
 
+@pytest.mark.parametrize("impl", ["compiled", "fused"])
 @pytest.mark.parametrize(
     ("algo", "read"),
     [(Algo.sors, "learned_reward"), (Algo.sac, "reward"), (Algo.sac_dense, "dense_reward")],
 )
-def test_sac_updates_read_the_reward_of_their_algo(tmp_path, algo, read):
-    """The fused SAC update (the default) must read learned_reward, reward or dense_reward; NaN in
-    the other keys must not reach it, NaN in its own key must (issue 10.10)."""
+def test_sac_updates_read_the_reward_of_their_algo(tmp_path, algo, read, impl):
+    """The SAC updates (compiled, the default, and fused) must read learned_reward, reward or
+    dense_reward; NaN in the other keys must not reach them, NaN in their own key must (issue 10.10)."""
     from torchrl_sors.fused_sac import FusedSACLoss
 
     cfg = tiny_config(algo=algo)
-    cfg.total_steps = 600
+    cfg.total_steps, cfg.sac.impl = 600, impl
     trainer = Trainer(cfg, tmp_path)
     trainer.train()
-    assert isinstance(trainer.update_loss, FusedSACLoss)
+    assert isinstance(trainer.update_loss, FusedSACLoss) and (trainer.sac_step is not None) == (impl == "compiled")
     clean_sample = trainer.sac_rb.sample
 
     def poisoned(keys):
-        def sample():
-            batch = clean_sample()
+        def sample(**kwargs):
+            batch = clean_sample(**kwargs)
             for key in keys:
                 batch["next", key] = torch.full_like(batch["next", "reward"], float("nan"))
             return batch

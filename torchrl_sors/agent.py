@@ -52,9 +52,9 @@ def make_sac(env: EnvBase, cfg: SACConfig, *, reward_key: str, device: str = "cp
     loss.set_keys(reward=reward_key)
     loss.make_value_estimator(gamma=cfg.gamma)
     update_loss = loss
-    if cfg.impl == "fused":
+    if cfg.impl in ("fused", "compiled"):  # compiled: the trainer wraps it in a CompiledSACUpdate
         update_loss = FusedSACLoss(loss, actor_net, reward_key=reward_key, gamma=cfg.gamma, action_spec=action_spec)
-    if compile:
+    if compile and cfg.impl != "compiled":  # impl=compiled compiles the whole update itself
         mode = "reduce-overhead" if torch.device(device).type == "cuda" else None
         if cfg.impl == "fused":  # compile the pure tensor function; reading the batch stays eager
             update_loss.losses = torch.compile(update_loss.losses, mode=mode)

@@ -66,11 +66,14 @@ class SACConfig:
     gamma: float = 0.99
     polyak: float = 0.995
     alpha_init: float = 0.2
-    impl: str = "fused"  # fused: FusedSACLoss on SACLoss's parameters (same losses, ~1.8x faster); torchrl: SACLoss
+    # compiled: the whole update (losses, gradients, Adam, Polyak) as one torch.compile'd program, a
+    # round's batches drawn at once; fused: FusedSACLoss on SACLoss's parameters (same losses);
+    # torchrl: SACLoss itself. All three compute the same updates (to float summation order).
+    impl: str = "compiled"
 
     def __post_init__(self):
-        if self.impl not in ("fused", "torchrl"):
-            raise ValueError(f"config: sac.impl={self.impl!r}; expected fused or torchrl.")
+        if self.impl not in ("compiled", "fused", "torchrl"):
+            raise ValueError(f"config: sac.impl={self.impl!r}; expected compiled, fused or torchrl.")
         _positive(self, "batch_size", "update_every", "updates_per_round", "actor_lr", "qvalue_lr", "alpha_lr")
         _positive(self, "alpha_init")
         if not 0 < self.gamma <= 1 or not 0 <= self.polyak < 1:

@@ -10,7 +10,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.objectives import SACLoss
 
-__all__ = ["FusedSACLoss"]
+__all__ = ["FusedSACLoss", "sac_losses"]
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
@@ -64,19 +64,6 @@ class FusedSACLoss:
         self.centre, self.half_range = (high + low) / 2, (high - low) / 2
         self.log_half_range = torch.log(self.half_range).sum()
 
-    def _sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Reparameterised TanhNormal sample and its log-probability (TorchRL's formulas)."""
-        loc, scale = self.actor_net(obs)
-        eps = torch.normal(torch.zeros_like(loc), torch.ones_like(loc))
-        u = loc + eps * scale
-        log_prob = (-0.5 * eps.square() - scale.log() - _HALF_LOG_2PI).sum(-1)
-        log_prob = log_prob - (2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))).sum(-1)
-        action = torch.tanh(u)
-        if self.affine:
-            action = self.centre + self.half_range * action
-            log_prob = log_prob - self.log_half_range
-        return action, log_prob
-
     def __call__(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
         nxt = batch.get("next")
         reward = nxt.get(self.reward_key).reshape(-1)
@@ -85,28 +72,69 @@ class FusedSACLoss:
             batch.get("observation"), batch.get("action"), nxt.get("observation"), reward, not_terminated
         )
 
-    def losses(self, obs, action, next_obs, reward, not_terminated) -> dict[str, torch.Tensor]:
+    def noise(self, batch_size: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The standard normal draws of one update, in ``SACLoss``'s order (next actions, then current)."""
+        shape = (batch_size, self.centre.numel())
+        return torch.randn(shape, device=self.centre.device), torch.randn(shape, device=self.centre.device)
+
+    def losses(self, obs, action, next_obs, reward, not_terminated, noise=None) -> dict[str, torch.Tensor]:
         """The losses from plain tensors (a pure function of them and the parameters: compilable)."""
-        alpha = self.loss.log_alpha.detach().exp()
+        eps_next, eps_cur = self.noise(obs.shape[0]) if noise is None else noise
+        return sac_losses(
+            self.actor_net,
+            self.q_layers,
+            self.target_layers,
+            self.loss.log_alpha,
+            (obs, action, next_obs, reward, not_terminated),
+            (eps_next, eps_cur),
+            gamma=self.gamma,
+            target_entropy=self.loss.target_entropy,
+            affine=(self.centre, self.half_range, self.log_half_range) if self.affine else None,
+        )
 
-        with torch.no_grad():  # target: r + gamma * (1 - terminated) * min_j (Q'_j(s', a') - alpha log pi)
-            next_action, next_log_prob = self._sample(next_obs)
-            next_q = _q_values(self.target_layers, torch.cat([next_obs, next_action], -1))
-            next_value = (next_q - alpha * next_log_prob).min(0).values
-            target = reward + self.gamma * not_terminated * next_value
-        q = _q_values(self.q_layers, torch.cat([obs, action], -1))
-        loss_qvalue = (q - target).square().sum(0).mean()
 
-        new_action, log_prob = self._sample(obs)
-        detached = [(w.detach(), b.detach()) for w, b in self.q_layers]
-        min_q = _q_values(detached, torch.cat([obs, new_action], -1)).min(0).values
-        loss_actor = (alpha * log_prob - min_q).mean()
-        log_prob = log_prob.detach()
-        loss_alpha = (-self.loss.log_alpha * (log_prob + self.loss.target_entropy)).mean()
-        return {
-            "loss_actor": loss_actor,
-            "loss_qvalue": loss_qvalue,
-            "loss_alpha": loss_alpha,
-            "alpha": alpha,
-            "entropy": -log_prob.mean(),
-        }
+def _tanh_normal_sample(loc, scale, eps, affine):
+    """Reparameterised TanhNormal sample and its log-probability (TorchRL's formulas)."""
+    u = loc + eps * scale
+    log_prob = (-0.5 * eps.square() - scale.log() - _HALF_LOG_2PI).sum(-1)
+    log_prob = log_prob - (2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))).sum(-1)
+    action = torch.tanh(u)
+    if affine is not None:
+        centre, half_range, log_half_range = affine
+        action = centre + half_range * action
+        log_prob = log_prob - log_half_range
+    return action, log_prob
+
+
+def sac_losses(actor, q_layers, target_layers, log_alpha, batch, noise, *, gamma, target_entropy, affine):
+    """SAC's three losses (v2, TD(0), l2) as a pure function of the parameters, batch and noise.
+
+    ``actor(obs) -> (loc, scale)``; ``q_layers`` / ``target_layers``: ``[(weight [N, out, in],
+    bias [N, out])]`` of the stacked Q-nets; ``batch``: ``(obs, action, next_obs, reward,
+    not_terminated)``; ``noise``: the standard normal draws ``(eps_next, eps_cur)``, ``[B, A]``
+    each. Shared by :class:`FusedSACLoss` and :mod:`torchrl_sors.compiled_sac`.
+    """
+    obs, action, next_obs, reward, not_terminated = batch
+    eps_next, eps_cur = noise
+    alpha = log_alpha.detach().exp()
+    with torch.no_grad():  # target: r + gamma * (1 - terminated) * min_j (Q'_j(s', a') - alpha log pi)
+        next_action, next_log_prob = _tanh_normal_sample(*actor(next_obs), eps_next, affine)
+        next_q = _q_values(target_layers, torch.cat([next_obs, next_action], -1))
+        next_value = (next_q - alpha * next_log_prob).min(0).values
+        target = reward + gamma * not_terminated * next_value
+    q = _q_values(q_layers, torch.cat([obs, action], -1))
+    loss_qvalue = (q - target).square().sum(0).mean()
+
+    new_action, log_prob = _tanh_normal_sample(*actor(obs), eps_cur, affine)
+    detached = [(w.detach(), b.detach()) for w, b in q_layers]
+    min_q = _q_values(detached, torch.cat([obs, new_action], -1)).min(0).values
+    loss_actor = (alpha * log_prob - min_q).mean()
+    log_prob = log_prob.detach()
+    loss_alpha = (-log_alpha * (log_prob + target_entropy)).mean()
+    return {
+        "loss_actor": loss_actor,
+        "loss_qvalue": loss_qvalue,
+        "loss_alpha": loss_alpha,
+        "alpha": alpha,
+        "entropy": -log_prob.mean(),
+    }

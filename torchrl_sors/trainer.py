@@ -35,6 +35,7 @@ from torchrl_sors.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
+from torchrl_sors.compiled_sac import METRICS, CompiledSACUpdate
 from torchrl_sors.config import Algo, TrainConfig, default_threads
 from torchrl_sors.diagnostics import kendall_tau
 from torchrl_sors.envs import make_env
@@ -91,6 +92,9 @@ class Trainer:
         self.actor, self.sac_loss, self.update_loss, self.sac_optim, self.target_update = make_sac(
             self.env, cfg.sac, reward_key=REWARD_KEY[cfg.algo], device=device, compile=cfg.compile
         )
+        self.sac_step = None  # sac.impl=compiled: one compiled program per update
+        if cfg.sac.impl == "compiled":
+            self.sac_step = CompiledSACUpdate(self.update_loss, self.sac_optim, polyak=cfg.sac.polyak)
         # One storage for SAC transitions and SORS episodes: every step is held once.
         self.storage = LazyTensorStorage(cfg.buffer_size, device=device)
         self.sac_rb = TensorDictReplayBuffer(storage=self.storage, batch_size=cfg.sac.batch_size)
@@ -148,6 +152,7 @@ class Trainer:
         checkpoint = latest_checkpoint(self.run_dir / "checkpoints")
         if checkpoint is not None:
             self.load_state(load_checkpoint(checkpoint))
+        self._first_sac_update = self.sac_updates  # this session's first update compiles: timed apart
         self.loggers = self._make_loggers()
 
     # ---- the loop ------------------------------------------------------------------------------
@@ -250,7 +255,9 @@ class Trainer:
         }
 
     def _update_sac(self) -> None:
-        names = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy")
+        if self.sac_step is not None:
+            return self._update_sac_compiled()
+        names = METRICS
         totals = torch.zeros(len(names))
         for _ in range(self.cfg.sac.updates_per_round):
             with timeit("sac_sample"):
@@ -270,6 +277,37 @@ class Trainer:
             self.sac_updates += 1
         self._check_finite("SAC parameters", self.sac_loss.parameters())
         self._metrics.update({f"sac/{k}": v for k, v in zip(names, (totals / self.cfg.sac.updates_per_round).tolist())})
+
+    def _sample_round(self, rounds: int) -> list[torch.Tensor]:
+        """A round's batches from one draw of ``rounds * batch_size`` transitions (as SBX does):
+        the same uniform sampling with replacement as ``rounds`` draws, one gather instead of
+        ``rounds``; relabelled at once under ``algo=sors`` (the reward does not change in a round).
+        Returns ``[obs, action, next_obs, reward, not_terminated]``, each ``[rounds, batch, ...]``."""
+        size = self.cfg.sac.batch_size
+        data = self.sac_rb.sample(batch_size=rounds * size)
+        nxt = data.get("next")
+        reward = nxt.get(self.update_loss.reward_key).reshape(rounds, size)
+        not_terminated = (~nxt.get("terminated")).reshape(rounds, size).to(reward.dtype)
+        obs, action = data.get("observation"), data.get("action")
+        tensors = [obs, action, nxt.get("observation")]
+        return [t.reshape(rounds, size, -1) for t in tensors] + [reward, not_terminated]
+
+    def _update_sac_compiled(self) -> None:
+        """``sac.impl=compiled``: a round of whole compiled updates, checked for finite losses once."""
+        rounds = self.cfg.sac.updates_per_round
+        with timeit("sac_sample"):
+            batches = self._sample_round(rounds)
+        totals = torch.zeros(len(METRICS))
+        for i in range(rounds):
+            first = self.sac_updates == self._first_sac_update  # compiles (or loads the compiled program)
+            with timeit("compile") if first else contextlib.nullcontext():
+                totals += self.sac_step(*(t[i] for t in batches))
+            self.sac_updates += 1
+        mean = totals / rounds
+        if not torch.isfinite(mean[:3]).all():  # a non-finite loss anywhere in the round
+            raise FloatingPointError(f"non-finite SAC loss {dict(zip(METRICS[:3], mean[:3].tolist()))}")
+        self._check_finite("SAC parameters", self.sac_loss.parameters())
+        self._metrics.update({f"sac/{k}": v for k, v in zip(METRICS, mean.tolist())})
 
     @staticmethod
     def _check_finite(what: str, params) -> None:
@@ -388,6 +426,8 @@ class Trainer:
         self.wall_before = state.get("wall", 0.0)
         self.sac_loss.load_state_dict(state["sac_loss"])
         self.sac_optim.load_state_dict(state["sac_optim"])
+        if self.sac_step is not None:
+            self.sac_step.bind()  # the optimiser's state tensors were replaced
         # Checkpoints load on the CPU; the stored transitions go back to the storage's device.
         rb_state = dict(state["replay_buffer"])
         rb_state["_storage"] = _to_device(rb_state["_storage"], self.storage.device)
