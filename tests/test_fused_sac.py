@@ -38,11 +38,16 @@ def test_fused_losses_and_gradients_equal_sacloss(env_id):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
 
 
-def test_compiled_fused_losses_and_gradients_equal_sacloss(monkeypatch):
+def test_compiled_fused_losses_and_gradients_equal_sacloss():
     """`compile=true`: torch.compile of the fused losses, with inductor drawing eager's random numbers."""
     import torch._inductor.config as inductor_config
 
-    monkeypatch.setattr(inductor_config, "fallback_random", True)  # same noise as eager, to compare
+    # same noise as eager, to compare; patch() restores the config (monkeypatch broke it for later compiles)
+    with inductor_config.patch(fallback_random=True):
+        _compare_compiled_fused_losses()
+
+
+def _compare_compiled_fused_losses():
     torch.manual_seed(0)
     env = make_env(EnvConfig(name="x", id="Hopper-v5", max_episode_steps=100), seed=0)
     cfg = SACConfig(hidden_sizes=[64, 64], qvalue_lr=1e-3, impl="fused")

@@ -3,15 +3,55 @@
 from __future__ import annotations
 
 import torch
-from tensordict.nn import NormalParamExtractor, TensorDictModule
+from tensordict import TensorDictBase
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictModuleBase
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
+from torchrl.envs.utils import exploration_type
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.modules.distributions.utils import safetanh_noeps
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from torchrl_sors.config import SACConfig
 from torchrl_sors.fused_sac import FusedSACLoss
 
-__all__ = ["make_sac"]
+__all__ = ["make_sac", "TanhNormalSampler"]
+
+
+class TanhNormalSampler(TensorDictModuleBase):
+    """Writes the action that the SAC ``ProbabilisticActor`` (TanhNormal) would, without its distribution.
+
+    Why it exists: collection calls the actor once per env step, and building TorchRL's
+    ``TanhNormal`` object (transforms, checks) costs about 0.2 ms of the ~0.25 ms of that call on
+    one core here. This module runs the same ``actor_net`` and draws the same standard normal
+    numbers in the same order as ``TanhNormal.rsample`` (``loc + eps * scale``, then TorchRL's safe
+    tanh and the affine map to the action bounds), so with the same RNG state it writes the same
+    actions (tested bit for bit). Under ``ExplorationType.DETERMINISTIC`` it writes
+    ``TanhNormal.deterministic_sample`` (the tanh of ``loc``). Collection only: it returns no
+    log-probability and no ``loc``/``scale``.
+
+    Args:
+        actor_net (nn.Module): ``observation -> (loc, scale)`` (MLP and NormalParamExtractor).
+        low / high (torch.Tensor): the action bounds.
+    """
+
+    def __init__(self, actor_net: torch.nn.Module, low: torch.Tensor, high: torch.Tensor):
+        super().__init__()
+        self.actor_net = actor_net
+        self.in_keys, self.out_keys = ["observation"], ["action"]
+        self.affine = not (bool((low == -1).all()) and bool((high == 1).all()))
+        self.register_buffer("centre", (high + low) / 2)
+        self.register_buffer("half_range", (high - low) / 2)
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        loc, scale = self.actor_net(tensordict.get("observation"))
+        if exploration_type() in (ExplorationType.RANDOM, None):  # the actor's default: sample
+            loc = loc + torch.normal(torch.zeros_like(loc), torch.ones_like(loc)) * scale
+        action = safetanh_noeps(loc)
+        if self.affine:
+            action = action * self.half_range + self.centre
+        tensordict.set("action", action)
+        return tensordict
 
 
 def make_sac(env: EnvBase, cfg: SACConfig, *, reward_key: str, device: str = "cpu", compile: bool = False):

@@ -26,7 +26,7 @@ from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
 
-from torchrl_sors.agent import make_sac
+from torchrl_sors.agent import TanhNormalSampler, make_sac
 from torchrl_sors.checkpoint import (
     CheckpointError,
     latest_checkpoint,
@@ -92,6 +92,9 @@ class Trainer:
         self.actor, self.sac_loss, self.update_loss, self.sac_optim, self.target_update = make_sac(
             self.env, cfg.sac, reward_key=REWARD_KEY[cfg.algo], device=device, compile=cfg.compile
         )
+        # Collection writes the actor's actions without building its TanhNormal (the same numbers).
+        spec = self.env.action_spec_unbatched.to(device)
+        self.collect_policy = TanhNormalSampler(self.actor.module[0].module, spec.space.low, spec.space.high)
         self.sac_step = None  # sac.impl=compiled: one compiled program per update
         if cfg.sac.impl == "compiled":
             self.sac_step = CompiledSACUpdate(self.update_loss, self.sac_optim, polyak=cfg.sac.polyak)
@@ -163,7 +166,7 @@ class Trainer:
         random_warmup = cfg.warmup_policy == "random" and self.env_steps < cfg.warmup_steps
         collector = Collector(
             self.env,
-            self.actor,
+            self.collect_policy,
             frames_per_batch=cfg.sac.update_every,
             total_frames=cfg.total_steps - self.env_steps,
             init_random_frames=cfg.warmup_steps - self.env_steps if random_warmup else None,
