@@ -1,0 +1,6 @@
+- seed=2
+- reward.precision=bf16
+- +env=hopper
+- +experiment=quick
+- logger.wandb=disabled
+- logger.progress=False
