@@ -1,0 +1,6 @@
+- seed=1
+- reward.precision=fp32
+- +env=halfcheetah
+- +experiment=quick
+- logger.wandb=disabled
+- logger.progress=False

@@ -1,0 +1,6 @@
+- seed=2
+- reward.precision=fp32
+- +env=halfcheetah
+- +experiment=quick
+- logger.wandb=disabled
+- logger.progress=False

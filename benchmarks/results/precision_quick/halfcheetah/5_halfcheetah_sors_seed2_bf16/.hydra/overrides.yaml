@@ -1,0 +1,6 @@
+- seed=2
+- reward.precision=bf16
+- +env=halfcheetah
+- +experiment=quick
+- logger.wandb=disabled
+- logger.progress=False
