@@ -297,3 +297,23 @@ def test_sors_trains_and_resumes_on_cuda(tmp_path):
     assert resumed.storage[:1]["observation"].device.type == "cuda"
     resumed.train()
     assert resumed.env_steps == 1500
+
+
+def test_async_collection_keeps_the_schedule_and_whole_episodes_and_follows_the_weights(tmp_path):
+    """async_collection=true: a worker process collects beside the updates (issue 11); the worker
+    acts with the trained weights (TorchRL moves them to shared memory; the compiled update rebinds)."""
+    cfg = tiny_config(async_collection=True)
+    trainer = Trainer(cfg, tmp_path)
+    trainer.train()
+    assert trainer.env_steps == 1000 and trainer.reward_updates == 6 and trainer.sac_updates == 2 * 11
+    index, episode_id, _ = trainer.pairs.latest_episodes(10**6)
+    steps = trainer.storage[index]
+    for e in range(int(episode_id.max()) + 1):
+        assert _whole(steps[episode_id == e])
+    # the compiled update writes into the parameters the worker reads
+    actor_params = list(trainer.collect_policy.actor_net.parameters())
+    assert all(p.is_shared() for p in actor_params)
+    bound = trainer.sac_step._params[: len(actor_params)]
+    assert all(b.data_ptr() == p.data_ptr() for b, p in zip(bound, actor_params))
+    with pytest.raises(ValueError, match="num_envs=1"):
+        tiny_config(async_collection=True, env=EnvConfig(name="hopper", id="Hopper-v5", num_envs=2))

@@ -140,6 +140,7 @@ class TrainConfig:
     num_threads: int | None = None  # None: this process's cores / joblib n_jobs (halved with reward.concurrent)
     flush_denormal: bool = True  # flush fp32 denormals to zero: saturating tanh nets otherwise run ~2x slower
     keep_freed_memory: bool = True  # glibc keeps freed blocks mapped: no page faults on each reward step's arrays
+    async_collection: bool = False  # collect in a worker process beside the updates (policy one round staler)
     compile: bool = False  # torch.compile the SAC losses (CUDA graphs on cuda); first-call time logged as time/compile
     resume: str | None = None  # a run directory to continue
     sac: SACConfig = field(default_factory=SACConfig)
@@ -157,6 +158,8 @@ class TrainConfig:
             raise ValueError(f"config: warmup_policy={self.warmup_policy!r}; expected random or policy.")
         if not (self.device == "cpu" or self.device.startswith("cuda")):
             raise ValueError(f"config: device={self.device!r}; expected cpu or cuda[:N].")
+        if self.async_collection and self.env is not MISSING and self.env.num_envs != 1:
+            raise ValueError(f"config: async_collection=true needs env.num_envs=1, got {self.env.num_envs}.")
         if self.env is not MISSING and self.sac.update_every % self.env.num_envs:
             raise ValueError(
                 f"config: sac.update_every={self.sac.update_every} must be a multiple of "
@@ -197,4 +200,6 @@ def default_threads(cfg: TrainConfig, *, jobs: int = 1) -> int:
     threads = max(1, cores // max(1, jobs))
     if cfg.algo == Algo.sors and cfg.reward.concurrent:
         threads = max(1, threads // 2)
+    if cfg.async_collection:  # the collector's worker process takes a core
+        threads = max(1, threads - 1)
     return threads

@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 from omegaconf import OmegaConf
 from torchrl._utils import timeit
-from torchrl.collectors import Collector
+from torchrl.collectors import AsyncCollector, Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.record.loggers import CSVLogger
@@ -100,7 +100,7 @@ class Trainer:
             self.sac_step = CompiledSACUpdate(self.update_loss, self.sac_optim, polyak=cfg.sac.polyak)
         # One storage for SAC transitions and SORS episodes: every step is held once.
         self.storage = LazyTensorStorage(cfg.buffer_size, device=device)
-        self.sac_rb = TensorDictReplayBuffer(storage=self.storage, batch_size=cfg.sac.batch_size)
+        self.sac_rb = TensorDictReplayBuffer(storage=self.storage)  # batch sizes given per sample
         if self.sors:
             rc = cfg.reward
             # The labels order episodes by the same (discounted or not) return as the loss: Eq. (1).
@@ -163,15 +163,7 @@ class Trainer:
         cfg = self.cfg
         if self.sors:  # a new collector restarts the env and its trajectory ids: open episodes never end
             self.pairs.drop_open_episodes()
-        random_warmup = cfg.warmup_policy == "random" and self.env_steps < cfg.warmup_steps
-        collector = Collector(
-            self.env,
-            self.collect_policy,
-            frames_per_batch=cfg.sac.update_every,
-            total_frames=cfg.total_steps - self.env_steps,
-            init_random_frames=cfg.warmup_steps - self.env_steps if random_warmup else None,
-            exploration_type=ExplorationType.RANDOM,
-        )
+        collector = self._make_collector()
         self._first_sac_update = self.sac_updates
         bar = tqdm(total=cfg.total_steps, initial=self.env_steps, unit="step", disable=not cfg.logger.progress)
         if self.env_steps == 0:
@@ -204,6 +196,26 @@ class Trainer:
                 self.reward_learner.close()
             self._close_loggers()
         return {**self._metrics, **self._last_eval}
+
+    def _make_collector(self):
+        cfg = self.cfg
+        random_warmup = cfg.warmup_policy == "random" and self.env_steps < cfg.warmup_steps
+        kwargs = {
+            "frames_per_batch": cfg.sac.update_every,
+            "total_frames": cfg.total_steps - self.env_steps,
+            "init_random_frames": cfg.warmup_steps - self.env_steps if random_warmup else None,
+            "exploration_type": ExplorationType.RANDOM,
+        }
+        if not cfg.async_collection:
+            return Collector(self.env, self.collect_policy, **kwargs)
+        # The env steps in a worker process (another core) while the updates run here, so each
+        # batch comes from a policy up to one round of updates older than in the plain loop.
+        seed = cfg.seed + self.env_steps
+        collector = AsyncCollector(functools.partial(_worker_env, cfg.env, seed), self.collect_policy, **kwargs)
+        collector.set_seed(seed)
+        if self.sac_step is not None:
+            self.sac_step.bind()  # TorchRL may have moved the policy's parameters to shared memory
+        return collector
 
     def _periodic(self, before: int) -> None:
         cfg, now = self.cfg, self.env_steps
@@ -264,7 +276,7 @@ class Trainer:
         totals = torch.zeros(len(names))
         for _ in range(self.cfg.sac.updates_per_round):
             with timeit("sac_sample"):
-                batch = self.sac_rb.sample()
+                batch = self.sac_rb.sample(batch_size=self.cfg.sac.batch_size)
             # with compile=true, this session's first update compiles forward and backward: timed apart
             first_compiled = self.cfg.compile and self.sac_updates == self._first_sac_update
             with timeit("compile") if first_compiled else contextlib.nullcontext():
@@ -446,6 +458,12 @@ class Trainer:
 
     def save(self) -> Path:
         return save_checkpoint(self.run_dir / "checkpoints", self.env_steps, self.state_dict())
+
+
+def _worker_env(cfg, seed: int):
+    """The training env in an asynchronous collector's worker process, on one thread."""
+    torch.set_num_threads(1)
+    return make_env(cfg, seed=seed)
 
 
 def _to_device(state, device: torch.device):
