@@ -12,15 +12,18 @@ off; extra ``key=value`` arguments override the config (e.g. ``sac.impl=torchrl`
 
 from __future__ import annotations
 
-import argparse
-import tempfile
 import time
 
-from omegaconf import OmegaConf
-from torchrl._utils import timeit
+PROCESS_START = time.perf_counter()  # before the heavy imports: the whole start-up is reported
 
-from torchrl_sors.config import TrainConfig, apply_preset
-from torchrl_sors.trainer import Trainer
+import argparse  # noqa: E402
+import tempfile  # noqa: E402
+
+from omegaconf import OmegaConf  # noqa: E402
+from torchrl._utils import timeit  # noqa: E402
+
+from torchrl_sors.config import TrainConfig, apply_preset  # noqa: E402
+from torchrl_sors.trainer import Trainer  # noqa: E402
 
 PHASES = ("sac_update", "sac_sample", "reward_update", "reward_wait", "replay_extend", "logging")
 
@@ -69,6 +72,7 @@ def main() -> None:
     cfg = apply_preset(OmegaConf.to_object(cfg))
     with tempfile.TemporaryDirectory() as run_dir:
         trainer = TimedTrainer(cfg, run_dir)
+        built = time.perf_counter() - PROCESS_START
         trainer.start_step = warmup + 100
         trainer.train()
     (t0, s0, p0), (t1, s1, p1) = trainer.marks["start"], trainer.marks["end"]
@@ -80,9 +84,10 @@ def main() -> None:
     extra = f" {' '.join(args.overrides)}" if args.overrides else ""
     compile_s = p1.get("compile", 0.0)
     compiled = f"; compile (first update, before the window) {compile_s:.1f} s" if compile_s else ""
+    startup = f"; start-up (imports, env, nets) {built:.1f} s, process {time.perf_counter() - PROCESS_START:.1f} s"
     print(
         f"torchrl_sors {args.algo} {args.env} threads={args.threads}{extra}: "
-        f"{(s1 - s0) / wall:.1f} env steps/s over {s1 - s0} steps ({wall:.1f} s; {parts}){compiled}"
+        f"{(s1 - s0) / wall:.1f} env steps/s over {s1 - s0} steps ({wall:.1f} s; {parts}){compiled}{startup}"
     )
 
 

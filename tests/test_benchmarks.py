@@ -23,3 +23,4 @@ def test_reward_update_benchmark_prints_every_preset_path_and_precision():
 def test_throughput_benchmark_reports_steps_and_split():
     out = run("throughput.py", "--algo", "sac", "--steps", "100")
     assert "env steps/s over 100 steps" in out and "sac_update=" in out and "collect=" in out
+    assert "start-up (imports, env, nets)" in out
