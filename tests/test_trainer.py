@@ -317,3 +317,16 @@ def test_async_collection_keeps_the_schedule_and_whole_episodes_and_follows_the_
     assert all(b.data_ptr() == p.data_ptr() for b, p in zip(bound, actor_params))
     with pytest.raises(ValueError, match="num_envs=1"):
         tiny_config(async_collection=True, env=EnvConfig(name="hopper", id="Hopper-v5", num_envs=2))
+
+
+def test_reward_precision_auto_resolves_from_the_cpu(monkeypatch):
+    from torchrl_sors import config
+
+    for native, expected in ((True, "bf16"), (False, "fp32")):
+        monkeypatch.setattr(config, "native_bf16_matmul", lambda native=native: native)
+        cfg = tiny_config(reward=RewardConfig(update_every=500, steps_per_update=3, num_pairs=4, precision="auto"))
+        assert cfg.reward.precision == expected
+    cfg = tiny_config(device="cuda", reward=RewardConfig(precision="auto"))
+    assert cfg.reward.precision == "fp32"  # off the CPU
+    with pytest.raises(ValueError, match="reward.precision='fp16'; expected fp32, bf16 or auto"):
+        RewardConfig(precision="fp16")

@@ -16,6 +16,7 @@ from enum import Enum
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
+from torchrl_sors.onednn_reward import native_bf16_matmul, onednn_available
 from torchrl_sors.preference_loss import KERNELS
 
 __all__ = ["Algo", "Preset", "EnvConfig", "SACConfig", "RewardConfig", "LoggerConfig", "TrainConfig", "apply_preset"]
@@ -92,14 +93,15 @@ class RewardConfig:
     weight_decay: float = 1e-5
     discount: float | None = None  # of the predicted return; None: from the preset (released 1, paper sac.gamma)
     kendall_episodes: int = 50  # recent episodes of the Kendall-tau diagnostic
-    precision: str = "fp32"  # fp32 | bf16 (input precision of the reward net's matrix products)
+    precision: str = "fp32"  # fp32 | bf16 | auto (input precision of the reward net's products; auto: bf16 on
+    # CPUs with bf16 matrix units, fp32 elsewhere and off the CPU; resolved when the run starts)
     kernel: str = "auto"  # auto | onednn | chunked | autograd (how the reward SGD step runs; see PreferenceLoss)
     chunk_size: int = 1024  # rows per member per chunk of kernel=chunked
     concurrent: bool = False  # reward rounds on a background thread, SAC one round staler (2-core CPUs)
 
     def __post_init__(self):
-        if self.precision not in ("fp32", "bf16"):
-            raise ValueError(f"config: reward.precision={self.precision!r}; expected fp32 or bf16.")
+        if self.precision not in ("fp32", "bf16", "auto"):
+            raise ValueError(f"config: reward.precision={self.precision!r}; expected fp32, bf16 or auto.")
         self.arch = None if self.arch is None else Preset(self.arch)
         _positive(self, "num_members", "update_every", "steps_per_update", "num_pairs", "lr", "kendall_episodes")
         _positive(self, "weight_decay", allow_zero=True)
@@ -184,6 +186,9 @@ def apply_preset(cfg: TrainConfig) -> TrainConfig:
         cfg.warmup_policy = "policy" if released else "random"
     if cfg.buffer_size is None:
         cfg.buffer_size = cfg.total_steps
+    if cfg.reward.precision == "auto":  # recorded resolved in the run's config.yaml
+        native = cfg.device == "cpu" and native_bf16_matmul()
+        cfg.reward.precision = "bf16" if native and onednn_available("bf16") else "fp32"
     return cfg
 
 

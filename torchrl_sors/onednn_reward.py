@@ -49,6 +49,15 @@ ROW_BUCKET = 512
 FP32_BACKWARD_ROWS = 1024
 
 
+def native_bf16_matmul() -> bool:
+    """Whether this CPU has bf16 matrix units (AMX tiles or AVX512-BF16), where bf16 products are
+    fast; elsewhere oneDNN emulates them and bf16 is slower than fp32."""
+    cpu = torch.cpu
+    return bool(getattr(cpu, "_is_amx_tile_supported", lambda: False)()) or bool(
+        getattr(cpu, "_is_avx512_bf16_supported", lambda: False)()
+    )
+
+
 def onednn_available(precision: Precision = "fp32") -> bool:
     """Whether this PyTorch build can run :func:`onednn_member_rewards` at ``precision`` on CPU."""
     ops = getattr(torch.ops, "mkldnn", None)
