@@ -322,11 +322,10 @@ def test_async_collection_keeps_the_schedule_and_whole_episodes_and_follows_the_
 def test_reward_precision_auto_resolves_from_the_cpu(monkeypatch):
     from torchrl_sors import config
 
-    for native, expected in ((True, "bf16"), (False, "fp32")):
+    for native, device, expected in ((True, "cpu", "bf16"), (False, "cpu", "fp32"), (True, "cuda", "fp32")):
         monkeypatch.setattr(config, "native_bf16_matmul", lambda native=native: native)
-        cfg = tiny_config(reward=RewardConfig(update_every=500, steps_per_update=3, num_pairs=4, precision="auto"))
-        assert cfg.reward.precision == expected
-    cfg = tiny_config(device="cuda", reward=RewardConfig(precision="auto"))
-    assert cfg.reward.precision == "fp32"  # off the CPU
+        cfg = tiny_config(device=device)
+        cfg.reward.precision = "auto"
+        assert apply_preset(cfg).reward.precision == expected
     with pytest.raises(ValueError, match="reward.precision='fp16'; expected fp32, bf16 or auto"):
         RewardConfig(precision="fp16")
