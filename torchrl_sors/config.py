@@ -143,7 +143,7 @@ class TrainConfig:
     flush_denormal: bool = True  # flush fp32 denormals to zero: saturating tanh nets otherwise run ~2x slower
     keep_freed_memory: bool = True  # glibc keeps freed blocks mapped: no page faults on each reward step's arrays
     async_collection: bool = False  # collect in a worker process beside the updates (policy one round staler)
-    compile: bool = False  # torch.compile the SAC losses (CUDA graphs on cuda); first-call time logged as time/compile
+    compile: bool = False  # torch.compile the losses of sac.impl=fused|torchrl (CUDA graphs on cuda); time/compile
     resume: str | None = None  # a run directory to continue
     sac: SACConfig = field(default_factory=SACConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
