@@ -16,6 +16,7 @@ from enum import Enum
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
+from torchrl_sors.onednn_reward import native_bf16_matmul, onednn_available
 from torchrl_sors.preference_loss import KERNELS
 
 __all__ = ["Algo", "Preset", "EnvConfig", "SACConfig", "RewardConfig", "LoggerConfig", "TrainConfig", "apply_preset"]
@@ -92,14 +93,15 @@ class RewardConfig:
     weight_decay: float = 1e-5
     discount: float | None = None  # of the predicted return; None: from the preset (released 1, paper sac.gamma)
     kendall_episodes: int = 50  # recent episodes of the Kendall-tau diagnostic
-    precision: str = "fp32"  # fp32 | bf16 (input precision of the reward net's matrix products)
+    precision: str = "fp32"  # fp32 | bf16 | auto (input precision of the reward net's products; auto: bf16 on
+    # CPUs with bf16 matrix units, fp32 elsewhere and off the CPU; resolved when the run starts)
     kernel: str = "auto"  # auto | onednn | chunked | autograd (how the reward SGD step runs; see PreferenceLoss)
     chunk_size: int = 1024  # rows per member per chunk of kernel=chunked
     concurrent: bool = False  # reward rounds on a background thread, SAC one round staler (2-core CPUs)
 
     def __post_init__(self):
-        if self.precision not in ("fp32", "bf16"):
-            raise ValueError(f"config: reward.precision={self.precision!r}; expected fp32 or bf16.")
+        if self.precision not in ("fp32", "bf16", "auto"):
+            raise ValueError(f"config: reward.precision={self.precision!r}; expected fp32, bf16 or auto.")
         self.arch = None if self.arch is None else Preset(self.arch)
         _positive(self, "num_members", "update_every", "steps_per_update", "num_pairs", "lr", "kendall_episodes")
         _positive(self, "weight_decay", allow_zero=True)
@@ -140,7 +142,8 @@ class TrainConfig:
     num_threads: int | None = None  # None: this process's cores / joblib n_jobs (halved with reward.concurrent)
     flush_denormal: bool = True  # flush fp32 denormals to zero: saturating tanh nets otherwise run ~2x slower
     keep_freed_memory: bool = True  # glibc keeps freed blocks mapped: no page faults on each reward step's arrays
-    compile: bool = False  # torch.compile the SAC losses (CUDA graphs on cuda); first-call time logged as time/compile
+    async_collection: bool = False  # collect in a worker process beside the updates (policy one round staler)
+    compile: bool = False  # torch.compile the losses of sac.impl=fused|torchrl (CUDA graphs on cuda); time/compile
     resume: str | None = None  # a run directory to continue
     sac: SACConfig = field(default_factory=SACConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
@@ -157,6 +160,8 @@ class TrainConfig:
             raise ValueError(f"config: warmup_policy={self.warmup_policy!r}; expected random or policy.")
         if not (self.device == "cpu" or self.device.startswith("cuda")):
             raise ValueError(f"config: device={self.device!r}; expected cpu or cuda[:N].")
+        if self.async_collection and self.env is not MISSING and self.env.num_envs != 1:
+            raise ValueError(f"config: async_collection=true needs env.num_envs=1, got {self.env.num_envs}.")
         if self.env is not MISSING and self.sac.update_every % self.env.num_envs:
             raise ValueError(
                 f"config: sac.update_every={self.sac.update_every} must be a multiple of "
@@ -181,6 +186,9 @@ def apply_preset(cfg: TrainConfig) -> TrainConfig:
         cfg.warmup_policy = "policy" if released else "random"
     if cfg.buffer_size is None:
         cfg.buffer_size = cfg.total_steps
+    if cfg.reward.precision == "auto":  # recorded resolved in the run's config.yaml
+        native = cfg.device == "cpu" and native_bf16_matmul()
+        cfg.reward.precision = "bf16" if native and onednn_available("bf16") else "fp32"
     return cfg
 
 
@@ -197,4 +205,6 @@ def default_threads(cfg: TrainConfig, *, jobs: int = 1) -> int:
     threads = max(1, cores // max(1, jobs))
     if cfg.algo == Algo.sors and cfg.reward.concurrent:
         threads = max(1, threads // 2)
+    if cfg.async_collection:  # the collector's worker process takes a core
+        threads = max(1, threads - 1)
     return threads
