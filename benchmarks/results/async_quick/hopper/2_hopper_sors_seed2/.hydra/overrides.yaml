@@ -1,0 +1,6 @@
+- seed=2
+- async_collection=True
+- +env=hopper
+- +experiment=quick
+- logger.wandb=disabled
+- logger.progress=False
