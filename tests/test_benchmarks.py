@@ -20,6 +20,11 @@ def test_reward_update_benchmark_prints_every_preset_path_and_precision():
     assert {line.split()[1] for line in lines} == {"autograd", "onednn", "chunk_size=8"}
 
 
+def test_collection_floor_benchmark_prints_its_three_loops():
+    lines = [line for line in run("collection_floor.py", "--steps", "100").splitlines() if "ms/step" in line]
+    assert len(lines) == 3
+
+
 def test_throughput_benchmark_reports_steps_and_split():
     out = run("throughput.py", "--algo", "sac", "--steps", "100")
     assert "env steps/s over 100 steps" in out and "sac_update=" in out and "collect=" in out
