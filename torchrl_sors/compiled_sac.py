@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import torch
-from torch.func import grad
+from torch.func import functional_call, grad
 
 from torchrl_sors.fused_sac import FusedSACLoss, sac_losses
 
@@ -29,7 +29,8 @@ class CompiledSACUpdate:
     ``state_dict`` and checkpoints are unchanged; call :meth:`bind` after loading one), and the
     noise is drawn eagerly in ``SACLoss``'s order, so with the same RNG state the update computes
     what ``FusedSACLoss`` + ``backward()`` + ``Adam.step()`` + ``SoftUpdate.step()`` compute (to float
-    summation order; tested). Supported: the agent of :func:`torchrl_sors.agent.make_sac`, an Adam
+    summation order; tested). Supported: the agent of :func:`torchrl_sors.agent.make_sac` (any
+    ``actor_net``, run with ``torch.func.functional_call``), an Adam
     without weight decay, amsgrad or lr schedules (the learning rates are read once, at
     :meth:`bind`).
 
@@ -64,42 +65,30 @@ class CompiledSACUpdate:
         if not 0.0 <= polyak < 1.0:
             raise ValueError(f"CompiledSACUpdate: polyak={polyak!r} must be in [0, 1).")
         self.fused, self.optimizer, self.polyak = fused, optimizer, float(polyak)
-        mlp, self._extractor = fused.actor_net[0], fused.actor_net[1]
-        layers = [m for m in mlp.modules() if isinstance(m, torch.nn.Linear)]
-        if [p for m in layers for p in (m.weight, m.bias)] != list(fused.actor_net.parameters()) or any(
-            isinstance(m, torch.nn.Module) and not isinstance(m, (torch.nn.Linear, torch.nn.ReLU, torch.nn.Sequential))
-            for m in mlp.modules()
-            if m is not mlp
-        ):
-            raise ValueError(
-                "CompiledSACUpdate: supports the actor of make_sac (Linear/ReLU MLP, NormalParamExtractor)."
-            )
-        self._actor_layers = layers
+        self._actor_names = [name for name, _ in fused.actor_net.named_parameters()]
         self._step = torch.compile(self._update, fullgraph=True) if compile else self._update
         self.bind()
 
     def bind(self) -> None:
         """(Re)reads the parameters, targets, learning rates and Adam state (e.g. after a load)."""
         fused, optimizer = self.fused, self.optimizer
-        actor = [p for layer in self._actor_layers for p in (layer.weight, layer.bias)]
+        actor = list(fused.actor_net.parameters())
         q = [t for layer in fused.q_layers for t in layer]
         params = [*actor, *q, fused.loss.log_alpha]
-        group_of = {}
+        # The optimiser holds SACLoss's parameter objects, matched here by storage.
+        held = {}
         for group in optimizer.param_groups:
             if group.get("amsgrad") or group.get("weight_decay") or group.get("maximize"):
                 raise ValueError("CompiledSACUpdate: supports plain Adam (no amsgrad, weight decay or maximize).")
-            for p in group["params"]:
-                group_of[p.data_ptr()] = group
-        missing = [i for i, p in enumerate(params) if p.data_ptr() not in group_of]
-        if missing or len(group_of) != len(params):
+            held.update((p.data_ptr(), (p, group)) for p in group["params"])
+        if len(held) != len(params) or any(p.data_ptr() not in held for p in params):
             raise ValueError(
                 "CompiledSACUpdate: the optimiser must hold exactly the actor, Q-net and temperature parameters."
             )
-        by_ptr = {p.data_ptr(): p for group in optimizer.param_groups for p in group["params"]}
         self._lr, self._beta1, self._beta2, self._eps = [], [], [], []
         self._moments, self._sq_moments, self._steps = [], [], []
         for p in params:
-            group, key = group_of[p.data_ptr()], by_ptr[p.data_ptr()]
+            key, group = held[p.data_ptr()]
             state = optimizer.state[key]
             if not state:  # what Adam creates on its first step (its step count as a float32 tensor)
                 state["step"] = torch.zeros((), dtype=torch.float32, device=p.device)
@@ -130,25 +119,16 @@ class CompiledSACUpdate:
             noise,
         )
 
-    def _actor(self, params, obs):
-        """The actor's MLP (Linear/ReLU) on ``params``, then its parameter-free NormalParamExtractor."""
-        h = obs
-        for i in range(0, len(params), 2):
-            h = torch.nn.functional.linear(h, params[i], params[i + 1])
-            if i < len(params) - 2:
-                h = torch.relu(h)
-        return self._extractor(h)
-
     def _update(self, params, moments, sq_moments, steps, targets, batch, noise) -> torch.Tensor:
         fused, na, nq = self.fused, self._num_actor, self._num_q
         affine = (fused.centre, fused.half_range, fused.log_half_range) if fused.affine else None
         targets_layers = list(zip(targets[0::2], targets[1::2]))
 
         def objective(trainable):
-            actor_params = trainable[:na]
+            actor_params = dict(zip(self._actor_names, trainable[:na]))
             q = trainable[na : na + nq]
             out = sac_losses(
-                lambda obs: self._actor(actor_params, obs),
+                lambda obs: functional_call(fused.actor_net, actor_params, (obs,)),
                 list(zip(q[0::2], q[1::2])),
                 targets_layers,
                 trainable[-1],
