@@ -65,12 +65,14 @@ class FusedSACLoss:
         self.log_half_range = torch.log(self.half_range).sum()
 
     def __call__(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+        return self.losses(*self.batch_tensors(batch))
+
+    def batch_tensors(self, batch: TensorDictBase) -> tuple[torch.Tensor, ...]:
+        """``(obs, action, next_obs, reward, not_terminated)`` of a batch of any batch shape."""
         nxt = batch.get("next")
-        reward = nxt.get(self.reward_key).reshape(-1)
-        not_terminated = (~nxt.get("terminated")).reshape(-1).to(reward.dtype)
-        return self.losses(
-            batch.get("observation"), batch.get("action"), nxt.get("observation"), reward, not_terminated
-        )
+        reward = nxt.get(self.reward_key).reshape(batch.shape)
+        not_terminated = (~nxt.get("terminated")).reshape(batch.shape).to(reward.dtype)
+        return batch.get("observation"), batch.get("action"), nxt.get("observation"), reward, not_terminated
 
     def noise(self, batch_size: int) -> tuple[torch.Tensor, torch.Tensor]:
         """The standard normal draws of one update, in ``SACLoss``'s order (next actions, then current)."""

@@ -293,19 +293,14 @@ class Trainer:
         self._check_finite("SAC parameters", self.sac_loss.parameters())
         self._metrics.update({f"sac/{k}": v for k, v in zip(names, (totals / self.cfg.sac.updates_per_round).tolist())})
 
-    def _sample_round(self, rounds: int) -> list[torch.Tensor]:
+    def _sample_round(self, rounds: int) -> tuple[torch.Tensor, ...]:
         """A round's batches from one draw of ``rounds * batch_size`` transitions (as SBX does):
         the same uniform sampling with replacement as ``rounds`` draws, one gather instead of
         ``rounds``; relabelled at once under ``algo=sors`` (the reward does not change in a round).
-        Returns ``[obs, action, next_obs, reward, not_terminated]``, each ``[rounds, batch, ...]``."""
+        Returns ``(obs, action, next_obs, reward, not_terminated)``, each ``[rounds, batch, ...]``."""
         size = self.cfg.sac.batch_size
-        data = self.sac_rb.sample(batch_size=rounds * size)
-        nxt = data.get("next")
-        reward = nxt.get(self.update_loss.reward_key).reshape(rounds, size)
-        not_terminated = (~nxt.get("terminated")).reshape(rounds, size).to(reward.dtype)
-        obs, action = data.get("observation"), data.get("action")
-        tensors = [obs, action, nxt.get("observation")]
-        return [t.reshape(rounds, size, -1) for t in tensors] + [reward, not_terminated]
+        data = self.sac_rb.sample(batch_size=rounds * size).reshape(rounds, size)
+        return self.update_loss.batch_tensors(data)
 
     def _update_sac_compiled(self) -> None:
         """``sac.impl=compiled``: a round of whole compiled updates, checked for finite losses once."""
