@@ -196,10 +196,15 @@ def register_configs() -> None:
     ConfigStore.instance().store(name="train_schema", node=TrainConfig)
 
 
+def available_cores() -> int:
+    """The cores this process may run on (its affinity mask where the OS has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def default_threads(cfg: TrainConfig, *, jobs: int = 1) -> int:
     """Intra-op threads when ``num_threads`` is None: the cores this process may use, shared by
     ``jobs`` parallel runs and, with ``reward.concurrent``, by the two training threads."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    cores = available_cores()
     if jobs < 0:  # joblib's convention: -1 all cores, -2 all but one, ...
         jobs = max(1, cores + 1 + jobs)
     threads = max(1, cores // max(1, jobs))

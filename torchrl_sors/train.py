@@ -11,7 +11,6 @@ Examples::
 
 from __future__ import annotations
 
-import os
 import signal
 import sys
 from pathlib import Path
@@ -22,7 +21,7 @@ from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_sors.checkpoint import CheckpointError
-from torchrl_sors.config import TrainConfig, apply_preset, default_threads, register_configs
+from torchrl_sors.config import TrainConfig, apply_preset, available_cores, default_threads, register_configs
 
 CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
 ENV_CHOICES = sorted(p.stem for p in (Path(CONF_DIR) / "env").glob("*.yaml"))
@@ -95,8 +94,7 @@ def _parallel_jobs(hydra_cfg: DictConfig) -> int:
         return launcher.n_jobs  # default_threads reads joblib's negative values
     cpus = launcher.get("cpus_per_task")
     if cpus:
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-        return -(-cores // cpus)
+        return -(-available_cores() // cpus)
     return 1
 
 
