@@ -23,6 +23,7 @@ from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl_sors.agent import TanhNormalSampler, make_sac
 from torchrl_sors.config import EnvConfig, SACConfig
 from torchrl_sors.envs import make_env
+from torchrl_sors.lean_collector import LeanCollector
 
 
 def main() -> None:
@@ -42,6 +43,12 @@ def main() -> None:
         pass
     collector.shutdown()
     print(f"Collector + TorchRL env:            {(time.perf_counter() - t0) / n * 1e3:.3f} ms/step")
+
+    collector = LeanCollector(env, policy, frames_per_batch=50, total_frames=n)
+    t0 = time.perf_counter()
+    for _ in collector:
+        pass
+    print(f"LeanCollector (collection=lean):    {(time.perf_counter() - t0) / n * 1e3:.3f} ms/step")
 
     td = env.reset()
     t0 = time.perf_counter()

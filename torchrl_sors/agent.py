@@ -8,7 +8,6 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictModu
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 from torchrl.envs.utils import exploration_type
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
-from torchrl.modules.distributions.utils import safetanh_noeps
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from torchrl_sors.config import SACConfig
@@ -41,16 +40,23 @@ class TanhNormalSampler(TensorDictModuleBase):
         self.affine = not (bool((low == -1).all()) and bool((high == 1).all()))
         self.register_buffer("centre", (high + low) / 2)
         self.register_buffer("half_range", (high - low) / 2)
+        self._tanh_lim = 1.0 - torch.finfo(low.dtype).resolution
 
     @torch.no_grad()
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        loc, scale = self.actor_net(tensordict.get("observation"))
-        if exploration_type() in (ExplorationType.RANDOM, None):  # the actor's default: sample
-            loc = loc + torch.normal(torch.zeros_like(loc), torch.ones_like(loc)) * scale
-        action = safetanh_noeps(loc)
+    def act(self, observation: torch.Tensor, *, sample: bool = True) -> torch.Tensor:
+        """The action for ``observation`` as a tensor: drawn (``sample=True``) or the deterministic one."""
+        loc, scale = self.actor_net(observation)
+        if sample:  # the same numbers as TanhNormal's torch.normal(zeros, ones)
+            loc = loc + torch.randn_like(loc) * scale
+        # TorchRL's safetanh_noeps without its autograd.Function wrapper (~30 us per call here)
+        action = loc.tanh().clamp(-self._tanh_lim, self._tanh_lim)
         if self.affine:
             action = action * self.half_range + self.centre
-        tensordict.set("action", action)
+        return action
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        sample = exploration_type() in (ExplorationType.RANDOM, None)  # the actor's default: sample
+        tensordict.set("action", self.act(tensordict.get("observation"), sample=sample))
         return tensordict
 
 

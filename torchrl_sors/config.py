@@ -143,6 +143,9 @@ class TrainConfig:
     flush_denormal: bool = True  # flush fp32 denormals to zero: saturating tanh nets otherwise run ~2x slower
     keep_freed_memory: bool = True  # glibc keeps freed blocks mapped: no page faults on each reward step's arrays
     async_collection: bool = False  # collect in a worker process beside the updates (policy one round staler)
+    # How the plain loop collects: lean (LeanCollector: the same batches as TorchRL's Collector, bit
+    # for bit, ~3x cheaper per step; one CPU env only), torchrl (Collector), auto (lean where it can)
+    collection: str = "auto"
     compile: bool = False  # torch.compile the losses of sac.impl=fused|torchrl (CUDA graphs on cuda); time/compile
     resume: str | None = None  # a run directory to continue
     sac: SACConfig = field(default_factory=SACConfig)
@@ -160,6 +163,13 @@ class TrainConfig:
             raise ValueError(f"config: warmup_policy={self.warmup_policy!r}; expected random or policy.")
         if not (self.device == "cpu" or self.device.startswith("cuda")):
             raise ValueError(f"config: device={self.device!r}; expected cpu or cuda[:N].")
+        if self.collection not in ("auto", "lean", "torchrl"):
+            raise ValueError(f"config: collection={self.collection!r}; expected auto, lean or torchrl.")
+        if self.collection == "lean" and (self.device != "cpu" or (self.env is not MISSING and self.env.num_envs != 1)):
+            raise ValueError(
+                f"config: collection=lean steps one env on the CPU (device={self.device!r}, "
+                f"env.num_envs={getattr(self.env, 'num_envs', 1)}); use collection=auto or torchrl."
+            )
         if self.async_collection and self.env is not MISSING and self.env.num_envs != 1:
             raise ValueError(f"config: async_collection=true needs env.num_envs=1, got {self.env.num_envs}.")
         if self.env is not MISSING and self.sac.update_every % self.env.num_envs:

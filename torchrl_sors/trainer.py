@@ -40,6 +40,8 @@ from torchrl_sors.config import Algo, TrainConfig, default_threads
 from torchrl_sors.diagnostics import kendall_tau
 from torchrl_sors.envs import make_env
 from torchrl_sors.heap import keep_freed_memory
+from torchrl_sors.lean_collector import LeanCollector
+from torchrl_sors.lean_collector import unsupported as lean_unsupported
 from torchrl_sors.pair_sampler import TrajectoryPairSampler
 from torchrl_sors.preference_loss import PreferenceLoss, episode_returns
 from torchrl_sors.reward_ensemble import RewardEnsemble
@@ -204,8 +206,10 @@ class Trainer:
             "frames_per_batch": cfg.sac.update_every,
             "total_frames": cfg.total_steps - self.env_steps,
             "init_random_frames": cfg.warmup_steps - self.env_steps if random_warmup else None,
-            "exploration_type": ExplorationType.RANDOM,
         }
+        if not cfg.async_collection and self._lean_collection():
+            return LeanCollector(self.env, self.collect_policy, **kwargs)  # Collector's batches, ~3x cheaper
+        kwargs["exploration_type"] = ExplorationType.RANDOM
         if not cfg.async_collection:
             return Collector(self.env, self.collect_policy, **kwargs)
         # The env steps in a worker process (another core) while the updates run here, so each
@@ -216,6 +220,13 @@ class Trainer:
         if self.sac_step is not None:
             self.sac_step.bind()  # TorchRL may have moved the policy's parameters to shared memory
         return collector
+
+    def _lean_collection(self) -> bool:
+        """``collection=lean`` (refused with the reason where it cannot step this env) or ``auto``."""
+        why = lean_unsupported(self.env)
+        if self.cfg.collection == "lean" and why is not None:
+            raise ValueError(f"config: collection=lean cannot collect here: {why}; use collection=auto or torchrl.")
+        return self.cfg.collection != "torchrl" and why is None
 
     def _periodic(self, before: int) -> None:
         cfg, now = self.cfg, self.env_steps
