@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch.func import functional_call, grad
 
@@ -101,6 +103,10 @@ class CompiledSACUpdate:
             self._beta1.append(float(group["betas"][0]))
             self._beta2.append(float(group["betas"][1]))
             self._eps.append(float(group["eps"]))
+        counts = {int(step) for step in self._steps}
+        if len(counts) != 1:
+            raise ValueError(f"CompiledSACUpdate: Adam's step counts differ between parameters ({sorted(counts)}).")
+        self._t = counts.pop()  # the update count, mirrored in Python for the bias corrections
         self._params = [p.detach() for p in params]  # views: in-place updates reach the parameters
         self._targets = [t.detach() for layer in fused.target_layers for t in layer]
         self._num_actor, self._num_q = len(actor), len(q)
@@ -109,7 +115,8 @@ class CompiledSACUpdate:
     def __call__(self, obs, action, next_obs, reward, not_terminated) -> torch.Tensor:
         """One update on a batch; returns the ``[5]`` tensor of :data:`METRICS` (no device sync)."""
         noise = self.fused.noise(obs.shape[0])
-        return self._step(
+        self._t += 1
+        out = self._step(
             self._params,
             self._moments,
             self._sq_moments,
@@ -117,9 +124,22 @@ class CompiledSACUpdate:
             self._targets,
             (obs, action, next_obs, reward, not_terminated),
             noise,
+            self._bias_corrections(self._t),
         )
+        return out
 
-    def _update(self, params, moments, sq_moments, steps, targets, batch, noise) -> torch.Tensor:
+    def _bias_corrections(self, t: int) -> torch.Tensor:
+        """Adam's step sizes ``lr / (1 - beta1**t)`` and ``sqrt(1 - beta2**t)`` per parameter.
+
+        Computed here in Python floats (float64), as ``torch.optim.Adam`` computes them, and passed
+        to the program as one tensor: inside it, inductor recomputed the float64 powers for every
+        element of the fused Adam loop (0.66 of ~3.7 ms per update, profiled)."""
+        rows = [
+            (lr / (1 - b1**t), math.sqrt(1 - b2**t)) for lr, b1, b2 in zip(self._lr, self._beta1, self._beta2)
+        ]
+        return torch.tensor(rows, dtype=self._params[0].dtype, device=self._params[0].device)
+
+    def _update(self, params, moments, sq_moments, steps, targets, batch, noise, corrections) -> torch.Tensor:
         fused, na, nq = self.fused, self._num_actor, self._num_q
         affine = (fused.centre, fused.half_range, fused.log_half_range) if fused.affine else None
         targets_layers = list(zip(targets[0::2], targets[1::2]))
@@ -145,14 +165,10 @@ class CompiledSACUpdate:
         with torch.no_grad():
             # torch.optim.Adam's (single-tensor) update, written out so that it joins the graph.
             for i, (p, g) in enumerate(zip(params, grads)):
-                step = steps[i]
-                step.add_(1)
+                steps[i].add_(1)  # Adam's own step count, kept for checkpoints
                 moments[i].lerp_(g, 1 - self._beta1[i])
                 sq_moments[i].mul_(self._beta2[i]).addcmul_(g, g, value=1 - self._beta2[i])
-                # the bias corrections in float64, as Adam computes them (1 - 0.999**t loses ~1e-4 in fp32)
-                t = step.to(torch.float64)
-                step_size = (self._lr[i] / (1 - self._beta1[i] ** t)).to(p.dtype)
-                bias2_sqrt = (1 - self._beta2[i] ** t).sqrt().to(p.dtype)
+                step_size, bias2_sqrt = corrections[i, 0], corrections[i, 1]
                 denom = sq_moments[i].sqrt() / bias2_sqrt + self._eps[i]
                 p.sub_(step_size * moments[i] / denom)
             # SoftUpdate: target <- polyak * target + (1 - polyak) * param, for the Q-nets.
