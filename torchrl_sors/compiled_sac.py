@@ -134,9 +134,7 @@ class CompiledSACUpdate:
         Computed here in Python floats (float64), as ``torch.optim.Adam`` computes them, and passed
         to the program as one tensor: inside it, inductor recomputed the float64 powers for every
         element of the fused Adam loop (0.66 of ~3.7 ms per update, profiled)."""
-        rows = [
-            (lr / (1 - b1**t), math.sqrt(1 - b2**t)) for lr, b1, b2 in zip(self._lr, self._beta1, self._beta2)
-        ]
+        rows = [(lr / (1 - b1**t), math.sqrt(1 - b2**t)) for lr, b1, b2 in zip(self._lr, self._beta1, self._beta2)]
         return torch.tensor(rows, dtype=self._params[0].dtype, device=self._params[0].device)
 
     def _update(self, params, moments, sq_moments, steps, targets, batch, noise, corrections) -> torch.Tensor:
