@@ -3,7 +3,10 @@ import math
 import pytest
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.modules import MLP
 
 from tests.conftest import collect
 from torchrl_sors import PreferenceLoss, RewardEnsemble, TrajectoryPairSampler, bradley_terry_loss, episode_returns
@@ -216,3 +219,108 @@ def test_missing_entries_and_bad_labels_get_clear_errors():
     with pytest.raises(KeyError, match="no 'episode_id' entry"):
         PreferenceLoss(RewardEnsemble(5, num_members=2))(renamed)
     assert torch.isfinite(loss(renamed)["loss_preference"])
+
+
+# ---- any TensorDict reward module (not a RewardEnsemble): plain autograd --------------------------
+
+
+class _Squeezed(nn.Module):  # writes [T] instead of [T, 1]
+    def __init__(self, net):
+        super().__init__()
+        self.net = net
+
+    def forward(self, *inputs):
+        return self.net(*inputs).squeeze(-1)
+
+
+def plain_reward(in_keys=("observation", "action"), in_features=5, *, squeeze=False, out_features=1):
+    mlp = MLP(in_features=in_features, out_features=out_features, num_cells=[8])  # concatenates its inputs
+    return TensorDictModule(_Squeezed(mlp) if squeeze else mlp, in_keys=list(in_keys), out_keys=["learned_reward"])
+
+
+@pytest.mark.parametrize("squeeze", [False, True], ids=["T_by_1", "T"])
+@pytest.mark.parametrize("discount", [1.0, 0.9])
+def test_plain_module_loss_equals_hand_computed_value(squeeze, discount):
+    """A TensorDictModule writing [T, 1] or [T]: Eq. (1) by hand on its rewards, gradients, untouched sample."""
+    torch.manual_seed(0)
+    module = plain_reward(squeeze=squeeze)
+    td = tiny_batch()
+    before = td.clone()
+    loss_fn = PreferenceLoss(module, discount=discount)
+    assert loss_fn.in_keys == ["observation", "action", "episode_id", "pair_label"]
+    out = loss_fn(td)
+    assert sorted(out.keys()) == ["accuracy", "loss_preference", "return_gap"]
+    with torch.no_grad():
+        r = module.module(td["observation"], td["action"]).reshape(-1)
+    R, expected, correct = [], 0.0, 0
+    for e in range(6):
+        own = r[td["episode_id"] == e]
+        R.append(float((own * discount ** torch.arange(own.numel())).sum()))
+    for p, label in enumerate([1.0, 0.0, 0.5]):
+        d = R[2 * p] - R[2 * p + 1]
+        expected += bce(d, label) / 3
+        correct += label != 0.5 and (d > 0) == (label > 0.5)
+    assert out["loss_preference"].item() == pytest.approx(expected, rel=1e-5)
+    assert out["accuracy"].item() == pytest.approx(correct / 2)
+    assert out["return_gap"].item() == pytest.approx(sum(abs(R[2 * p] - R[2 * p + 1]) for p in range(3)) / 3)
+    assert not out["accuracy"].requires_grad and not out["return_gap"].requires_grad
+    out["loss_preference"].backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters())
+    assert td.keys() == before.keys() and (td == before).all()  # the module wrote into a selection only
+
+
+def test_plain_state_only_module_reads_only_its_in_keys():
+    torch.manual_seed(0)
+    module = plain_reward(["observation"], 3)
+    td = tiny_batch()
+    ref = PreferenceLoss(module)(td)["loss_preference"]
+    td["action"] = td["action"] + 100.0  # not an input of this module
+    torch.testing.assert_close(PreferenceLoss(module)(td)["loss_preference"], ref)
+    assert torch.isfinite(PreferenceLoss(module)(td.exclude("action"))["loss_preference"])
+
+
+def test_plain_module_rejects_ensemble_only_options_and_member_pairs():
+    module = plain_reward()
+    for kernel in ("auto", "autograd"):
+        assert PreferenceLoss(module, kernel=kernel).resolved_kernel() == "autograd"
+    for kernel in ("onednn", "chunked"):
+        with pytest.raises(ValueError, match=rf"kernel='{kernel}' needs a RewardEnsemble.*'auto' or 'autograd'"):
+            PreferenceLoss(module, kernel=kernel)
+    with pytest.raises(ValueError, match=r"precision='bf16' needs a RewardEnsemble.*precision='fp32'"):
+        PreferenceLoss(module, precision="bf16")
+    with pytest.raises(ValueError, match="kernel='triton'; expected one of"):  # unknown values: as before
+        PreferenceLoss(module, kernel="triton")
+    member_id = torch.tensor([0, 0, 0, 0, 0, 1, 1, 1, 2, 2, 2])
+    with pytest.raises(ValueError, match=r"'member_id' entry.*no members.*num_members=None"):
+        PreferenceLoss(module)(tiny_batch(member_id))
+
+
+class _NoKeys(nn.Module):
+    in_keys = ["observation"]
+
+    def forward(self, td):
+        return td
+
+
+def test_plain_module_bad_outputs_get_clear_errors():
+    with pytest.raises(TypeError, match="non-empty in_keys and out_keys.*got Linear"):
+        PreferenceLoss(nn.Linear(5, 1))
+    with pytest.raises(TypeError, match=r"got _NoKeys with in_keys=\['observation'\], out_keys=None"):
+        PreferenceLoss(_NoKeys())
+    with pytest.raises(ValueError, match=r"'learned_reward' has shape \(11, 2\); expected one reward per step"):
+        PreferenceLoss(plain_reward(out_features=2))(tiny_batch())
+    seq = TensorDictSequential(
+        TensorDictModule(
+            MLP(in_features=5, out_features=4, depth=0), in_keys=["observation", "action"], out_keys=["hidden"]
+        ),
+        TensorDictModule(nn.Linear(4, 1), in_keys=["hidden"], out_keys=["learned_reward"]),
+    )
+    with pytest.raises(ValueError, match="'hidden' has shape.*selected_out_keys"):
+        PreferenceLoss(seq)(tiny_batch())
+    with pytest.raises(KeyError, match="reads action, which the batch lacks"):
+        PreferenceLoss(plain_reward())(tiny_batch().exclude("action"))
+    module = plain_reward()
+    with torch.no_grad():
+        module.module[0].weight[0, 0] = float("nan")
+    with pytest.raises(FloatingPointError, match="non-finite"):
+        PreferenceLoss(module)(tiny_batch())

@@ -211,3 +211,64 @@ def test_non_finite_check_can_be_disabled(net, transitions):
     with torch.no_grad():
         net.head[0, 0] = float("nan")
     assert torch.isnan(rb.sample()["next", "learned_reward"]).all()
+
+
+# ---- any TensorDict reward module ---------------------------------------------------------------
+
+
+class _Squeezed(nn.Module):  # writes [B] instead of [B, 1]
+    def __init__(self, net):
+        super().__init__()
+        self.net = net
+
+    def forward(self, *inputs):
+        return self.net(*inputs).squeeze(-1)
+
+
+def plain_reward(in_keys=("observation", "action"), in_features=14, *, squeeze=False, out_features=1):
+    mlp = MLP(in_features=in_features, out_features=out_features, num_cells=[16])  # concatenates its inputs
+    return TensorDictModule(_Squeezed(mlp) if squeeze else mlp, in_keys=list(in_keys), out_keys=["r"])
+
+
+@pytest.mark.parametrize("squeeze", [False, True], ids=["B_by_1", "B"])
+def test_plain_module_reward_is_written_as_b_by_1(transitions, squeeze):
+    module = plain_reward(squeeze=squeeze)
+    rb = make_buffer(module, transitions)
+    batch = rb.sample()
+    mlp = module.module.net if squeeze else module.module
+    with torch.no_grad():
+        expected = mlp(batch["observation"], batch["action"])  # [B, 1]
+    learned = batch["next", "learned_reward"]
+    assert learned.shape == (32, 1) and not learned.requires_grad
+    assert torch.equal(learned, expected)
+    assert "r" not in batch  # the module's own out key stays out of the batch
+    torch.testing.assert_close(batch["next", "reward"], transitions["next", "reward"][batch["index"]])
+    assert rb._transform[0].reward_network is module and module.training
+
+
+def test_plain_state_only_module_and_new_weights(hopper, transitions):
+    module = plain_reward(["observation"], hopper.observation_spec["observation"].shape[-1])
+    rb = make_buffer(module, transitions, out_key=("next", "r_theta"))
+    with torch.no_grad():
+        module.module[0].weight.mul_(3.0)  # seen at the next sample: no copy, no cache
+    batch = rb.sample()
+    with torch.no_grad():
+        assert torch.equal(batch["next", "r_theta"], module.module(batch["observation"]))
+
+
+def test_plain_module_misuse_gets_clear_errors(transitions):
+    with pytest.raises(TypeError, match="non-empty in_keys and out_keys.*got Linear"):
+        RewardRelabel(nn.Linear(14, 1))
+    with pytest.raises(ValueError, match="overwrite the env reward"):
+        RewardRelabel(plain_reward(), out_key=("next", "reward"))
+    with pytest.raises(ValueError, match=r"'r' has shape \(32, 2\); expected one reward per step"):
+        make_buffer(plain_reward(out_features=2), transitions).sample()
+    missing = TensorDictModule(nn.Linear(3, 1), in_keys=["pixels"], out_keys=["r"])
+    with pytest.raises(KeyError, match="reads pixels, which the batch lacks. Entries present: .*observation"):
+        make_buffer(missing, transitions).sample()
+    module = plain_reward()
+    rb = make_buffer(module, transitions)
+    with torch.no_grad():
+        module.module[0].weight[0, 0] = float("nan")
+    with pytest.raises(FloatingPointError, match="not finite"):
+        rb.sample()

@@ -8,6 +8,7 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import _reduce
@@ -46,6 +47,53 @@ def episode_returns(
     return out.index_add_(-1, episode_id, step_rewards)
 
 
+def check_reward_module(module, owner: str) -> None:
+    """Raises unless ``module`` is a callable with non-empty ``in_keys`` and ``out_keys`` (a TensorDict module)."""
+    in_keys, out_keys = getattr(module, "in_keys", None), getattr(module, "out_keys", None)
+    if not callable(module) or not in_keys or not out_keys:
+        raise TypeError(
+            f"{owner}: the reward model must be a TensorDict module with non-empty in_keys and out_keys "
+            f"(e.g. TensorDictModule(net, in_keys=['observation', 'action'], out_keys=['learned_reward'])); "
+            f"got {type(module).__name__} with in_keys={in_keys!r}, out_keys={out_keys!r}."
+        )
+
+
+def module_step_rewards(
+    module, tensordict: TensorDictBase, steps: tuple[int, ...], owner: str, *, device: torch.device | None = None
+) -> torch.Tensor:
+    """The reward, shaped ``steps``, that a TensorDict module writes under its ``out_keys[0]``.
+
+    The module runs on a selection of ``tensordict``'s entries (its ``in_keys``, moved to ``device``
+    if given): a new TensorDict sharing those tensors, so what it writes never reaches
+    ``tensordict``. Its output must be one reward per step: shaped ``steps`` or ``(*steps, 1)``.
+    """
+    selected = tensordict.select(*module.in_keys, strict=False)
+    missing = [key for key in module.in_keys if selected.get(key, None) is None]
+    if missing:
+        raise KeyError(
+            f"{owner}: the reward model reads {', '.join(map(str, missing))}, which the batch lacks. Entries "
+            f"present: {', '.join(sorted(map(str, tensordict.keys(True, True))))}."
+        )
+    if device is not None:
+        selected = selected.to(device)
+    result = module(selected)
+    result = selected if result is None else result
+    out_key = module.out_keys[0]
+    reward = result.get(out_key, None) if isinstance(result, TensorDictBase) else None
+    if not isinstance(reward, torch.Tensor):
+        raise KeyError(f"{owner}: the reward model wrote no tensor under its out_keys[0]={out_key!r}.")
+    steps = tuple(steps)
+    if tuple(reward.shape) not in (steps, (*steps, 1)):
+        raise ValueError(
+            f"{owner}: the reward model's {out_key!r} has shape {tuple(reward.shape)}; expected one reward "
+            f"per step, {steps} or {(*steps, 1)}: reduce an ensemble's members to one reward, and put the "
+            "reward first in out_keys (a TensorDictSequential: selected_out_keys=[reward key])."
+        )
+    if not reward.is_floating_point():
+        raise TypeError(f"{owner}: the reward model's {out_key!r} must be a floating tensor, got {reward.dtype}.")
+    return reward.reshape(steps)
+
+
 def bradley_terry_loss(returns: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
     """Eq. (1) of the paper for pairs of episodes (2i, 2i+1), one value a pair.
 
@@ -65,27 +113,39 @@ def bradley_terry_loss(returns: torch.Tensor, labels: torch.Tensor) -> torch.Ten
 
 
 class PreferenceLoss(LossModule):
-    """Bradley-Terry (T-REX) loss on pairs of whole episodes, one term per ensemble member.
+    """Bradley-Terry (T-REX) loss on pairs of whole episodes, for any per-step reward model.
 
-    For each pair (tau_i, tau_j) and each member k, the predicted returns are
-    ``R_k(tau) = sum_t discount**t r_k(s_t, a_t)`` and the loss is
-    ``BCE_with_logits(R_k(tau_i) - R_k(tau_j), label)``: Eq. (1) of the paper, where the label is 1
-    when the first episode has the higher sparse return, 0 when lower, 0.5 on a tie. The loss is
-    averaged over pairs and members.
+    For each pair (tau_i, tau_j) the predicted returns are ``R(tau) = sum_t discount**t r(s_t, a_t)``
+    and the loss is ``BCE_with_logits(R(tau_i) - R(tau_j), label)``: Eq. (1) of the paper, where the
+    label is 1 when the first episode has the higher sparse return, 0 when lower, 0.5 on a tie.
+
+    The reward model is either
+
+    - a :class:`~torchrl_sors.RewardEnsemble`: one term per member k (its own ``r_k``), averaged
+      over pairs and members, computed by the fast kernels below; or
+    - any other TensorDict module (a ``TensorDictModule`` around an MLP or a CNN, a state-only
+      reward, your own ensemble) that reads its ``in_keys`` from a flat ``[T]`` tensordict of steps
+      and writes one reward per step, ``[T]`` or ``[T, 1]``, under its ``out_keys[0]``. It runs with
+      plain autograd on a selection of its ``in_keys`` (what it writes never reaches the sample);
+      ``kernel`` must be "auto" or "autograd" and ``precision`` "fp32" (wrap your module's forward
+      in ``torch.autocast`` for lower precision).
 
     Input layout (what :class:`~torchrl_sors.TrajectoryPairSampler` writes; any source works):
-    a flat ``[T]`` tensordict with the reward net's ``in_keys`` per step, ``episode_id`` (the
+    a flat ``[T]`` tensordict with the reward model's ``in_keys`` per step, ``episode_id`` (the
     step's episode; episodes ``2i`` and ``2i+1`` form pair ``i``) and ``pair_label`` (the pair's
     label, repeated on every step of the pair). When ``member_id`` (per step) is present, member k
-    is trained only on the pairs tagged k (the authors' code: one mini-batch of pairs per member);
-    otherwise every member is trained on every pair.
+    of a :class:`~torchrl_sors.RewardEnsemble` is trained only on the pairs tagged k (the authors'
+    code: one mini-batch of pairs per member); otherwise every member is trained on every pair.
+    Other modules have no members to route pairs to: a sample with ``member_id`` raises a
+    ``ValueError`` (draw pairs with ``TrajectoryPairSampler(num_members=None)``) rather than
+    silently training on the union of the members' pairs.
 
     Returns a TensorDict with ``loss_preference`` and detached metrics: ``accuracy`` (share of
-    non-tied pairs that the members order as the label) and ``return_gap`` (mean absolute
-    difference of the predicted returns of a pair).
+    non-tied pairs that the model (each member) orders as the label) and ``return_gap`` (mean
+    absolute difference of the predicted returns of a pair).
 
     Args:
-        reward_network (RewardEnsemble): the learned reward.
+        reward_network (RewardEnsemble or TensorDict module): the learned reward (see above).
 
     Keyword Args:
         discount (float): discount of the predicted return. Defaults to 1.0 (the released code; the
@@ -93,12 +153,15 @@ class PreferenceLoss(LossModule):
         num_episodes (int, optional): the number of episodes of every sample, if fixed; avoids a
             device sync and keeps the loss compilable. Read from ``episode_id`` otherwise.
         reduction ("mean" | "sum" | "none"): reduction over pairs and members. Defaults to "mean".
-        precision ("fp32" | "bf16"): input precision of the reward net's matrix products. "bf16"
-            uses the CPU's bf16 matrix units (about 3 significant digits per product); returns and
-            the loss are always summed in fp32. Defaults to "fp32".
-        kernel ("auto" | "onednn" | "chunked" | "autograd"): how the reward net runs over the
-            batch. "onednn": :func:`~torchrl_sors.onednn_reward.onednn_member_rewards`, whole-batch
-            oneDNN products with tanh fused in and a hand-written backward (CPU). "chunked":
+        precision ("fp32" | "bf16"): input precision of a :class:`~torchrl_sors.RewardEnsemble`'s
+            matrix products. "bf16" uses the CPU's bf16 matrix units (about 3 significant digits per
+            product); returns and the loss are always summed in fp32. Other modules: "fp32" only.
+            Defaults to "fp32".
+        kernel ("auto" | "onednn" | "chunked" | "autograd"): how a
+            :class:`~torchrl_sors.RewardEnsemble` runs over the batch (other modules: "auto" or
+            "autograd", both the module itself under autograd). "onednn":
+            :func:`~torchrl_sors.onednn_reward.onednn_member_rewards`, whole-batch oneDNN products
+            with tanh fused in and a hand-written backward (CPU). "chunked":
             :func:`~torchrl_sors.chunked_reward.chunked_member_rewards`, ``chunk_size`` rows per
             member at a time with a hand-written backward. "autograd": the plain module
             (``torch.autocast`` for bf16). All three compute the same values in fp32 (to float
@@ -131,6 +194,21 @@ class PreferenceLoss(LossModule):
         >>> out["loss_preference"].backward()
         >>> sorted(out.keys())
         ['accuracy', 'loss_preference', 'return_gap']
+
+        Any TensorDict module that writes one reward per step, here a state-only MLP:
+
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.modules import MLP
+        >>> mlp = TensorDictModule(MLP(in_features=4, out_features=1, num_cells=[16]),
+        ...                        in_keys=["observation"], out_keys=["learned_reward"])
+        >>> out = PreferenceLoss(mlp, discount=0.99)(td)
+        >>> out["loss_preference"].backward()
+        >>> "learned_reward" in td.keys()     # the sample is not written to
+        False
+        >>> PreferenceLoss(mlp, kernel="onednn")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: PreferenceLoss: kernel='onednn' needs a RewardEnsemble; ... kernel='auto' or 'autograd'.
     """
 
     @dataclass
@@ -152,7 +230,7 @@ class PreferenceLoss(LossModule):
 
     def __init__(
         self,
-        reward_network: RewardEnsemble,
+        reward_network: RewardEnsemble | TensorDictModuleBase,
         *,
         discount: float = 1.0,
         num_episodes: int | None = None,
@@ -183,6 +261,20 @@ class PreferenceLoss(LossModule):
             raise ValueError(f"PreferenceLoss: kernel={kernel!r}; expected one of {', '.join(KERNELS)}.")
         if kernel == "onednn" and not onednn_available(precision):
             raise ValueError(f"PreferenceLoss: kernel='onednn' at {precision}, but this PyTorch build lacks it.")
+        self.is_ensemble = isinstance(reward_network, RewardEnsemble)
+        if not self.is_ensemble:  # any TensorDict module: plain autograd, fp32
+            check_reward_module(reward_network, "PreferenceLoss")
+            name = type(reward_network).__name__
+            if kernel not in ("auto", "autograd"):
+                raise ValueError(
+                    f"PreferenceLoss: kernel={kernel!r} needs a RewardEnsemble; a {name} runs with "
+                    "kernel='auto' or 'autograd'."
+                )
+            if precision != "fp32":
+                raise ValueError(
+                    f"PreferenceLoss: precision={precision!r} needs a RewardEnsemble; a {name} runs with "
+                    "precision='fp32' (use torch.autocast in its forward for lower precision)."
+                )
         self.kernel = kernel
         self.chunk_size = chunk_size
         self.check_finite = check_finite
@@ -200,7 +292,9 @@ class PreferenceLoss(LossModule):
         return ["loss_preference", "accuracy", "return_gap"]
 
     def resolved_kernel(self, device: torch.device | str = "cpu") -> Kernel:
-        """The kernel this loss runs on ``device`` ("auto" resolved)."""
+        """The kernel this loss runs on ``device`` ("auto" resolved; "autograd" for a non-ensemble module)."""
+        if not self.is_ensemble:
+            return "autograd"
         if self.kernel != "auto":
             return self.kernel
         if torch.device(device).type != "cpu":
@@ -272,9 +366,20 @@ class PreferenceLoss(LossModule):
         num_episodes = self.num_episodes if self.num_episodes is not None else int(episode_id.max()) + 1
         if num_episodes % 2:
             raise ValueError(f"PreferenceLoss: got {num_episodes} episodes; pairs need an even number.")
-        x = self.reward_network.inputs(tensordict).reshape(episode_id.numel(), -1)
         member = tensordict.get(keys.member_id, None)
-        rewards = self._step_rewards(x, None if member is None else member.reshape(-1))
+        if self.is_ensemble:
+            x = self.reward_network.inputs(tensordict).reshape(episode_id.numel(), -1)
+            rewards = self._step_rewards(x, None if member is None else member.reshape(-1))
+        else:
+            if member is not None:
+                raise ValueError(
+                    f"PreferenceLoss: the sample has a {keys.member_id!r} entry (per-member pairs, from "
+                    f"TrajectoryPairSampler(num_members=...)), but a {type(self.reward_network).__name__} "
+                    "has no members to route them to (only RewardEnsemble does). Draw pairs with "
+                    f"num_members=None, or drop the entry (td.exclude({keys.member_id!r})) to train on "
+                    "every pair as one set."
+                )
+            rewards = module_step_rewards(self.reward_network, tensordict, (episode_id.numel(),), "PreferenceLoss")
         returns = episode_returns(rewards, episode_id, num_episodes, discount=self.discount)
         step_label = step_label.to(returns.dtype)
         labels = step_label.new_zeros(num_episodes // 2).scatter_(0, episode_id // 2, step_label)
