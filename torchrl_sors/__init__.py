@@ -3,6 +3,7 @@
 from torchrl_sors.chunked_reward import chunked_member_rewards
 from torchrl_sors.delayed_reward import DelayedReward
 from torchrl_sors.episode_index import CompleteEpisodes, EpisodeIndex
+from torchrl_sors.ircr import EpisodeStepSampler, GuidanceReward
 from torchrl_sors.pair_sampler import TrajectoryPairSampler
 from torchrl_sors.preference_loss import PreferenceLoss, bradley_terry_loss, episode_returns
 from torchrl_sors.reward_ensemble import REWARD_PRESETS, RewardEnsemble
@@ -24,4 +25,6 @@ __all__ = [
     "bradley_terry_loss",
     "EpisodeIndex",
     "CompleteEpisodes",
+    "EpisodeStepSampler",
+    "GuidanceReward",
 ]

@@ -97,6 +97,11 @@ class EpisodeIndex(Sampler):
     writes): :meth:`complete_episodes` (lengths and returns), :meth:`episode_steps` (the storage
     rows of whole episodes), :meth:`step_rows` (the rows of chosen steps), :meth:`latest_episodes`.
 
+    **Samples.** A sampling subclass returns per-step entries (``"episode_return"``, ...) with the
+    rows it draws; they are in the batch already when the buffer's transforms run (TorchRL adds a
+    sampler's info only after them), so a transform such as :class:`~torchrl_sors.GuidanceReward`
+    can read them.
+
     Keyword Args:
         discount (float): discount of the sparse return. Defaults to 1.0.
         generator (torch.Generator, optional): the generator of the draws of a sampling subclass;
@@ -147,6 +152,7 @@ class EpisodeIndex(Sampler):
         self.traj_key, self.done_key, self.reward_key, self.start_key = traj_key, done_key, reward_key, start_key
         #: Guards the bookkeeping; see *Threads* in the class docstring.
         self.lock = threading.RLock()
+        self._pending = threading.local()  # the info of this thread's last sample: see _set_sample_names
         self._empty()
 
     @property
@@ -422,13 +428,26 @@ class EpisodeIndex(Sampler):
             "(pairs of episodes), EpisodeStepSampler (steps, IRCR) or EpisodeSubsetSampler (step subsets, RRD)."
         )
 
-    @staticmethod
-    def _on_storage_device(info: dict, storage: Storage) -> dict:
-        """The per-step entries of a sample, moved to the storage's device."""
+    def _sample_info(self, info: dict, storage: Storage) -> dict:
+        """The per-step entries a :meth:`sample` returns: moved to the storage's device, and kept
+        (per thread) for :meth:`_set_sample_names`, which puts them in the batch before transforms."""
         device = getattr(storage, "device", None)
         if isinstance(device, torch.device) and device.type != "cpu":
-            return {key: value.to(device) for key, value in info.items()}
+            info = {key: value.to(device) for key, value in info.items()}
+        self._pending.info = info
         return info
+
+    def _set_sample_names(self, data):
+        # A replay buffer merges the sampler's info into the batch only after its transforms ran,
+        # and has no public hook between gather and transforms; this Sampler hook, which the buffer
+        # calls right after gathering the rows its sample() drew (same call, same thread), puts the
+        # per-step entries in first, so a transform (e.g. GuidanceReward) can read them.
+        info, self._pending.info = getattr(self._pending, "info", None), None
+        fits = info is not None and isinstance(data, TensorDictBase) and data.ndim == 1
+        if fits and all(value.shape[:1] == data.shape for value in info.values()):
+            with data.unlock_():
+                data.update(info)
+        return data
 
     def draw(self, storage: Storage, batch_size: int, *, keys: list[NestedKey] | None = None) -> TensorDictBase:
         """One sample, drawn and gathered under :attr:`lock` (safe beside writes that hold it).
@@ -439,6 +458,7 @@ class EpisodeIndex(Sampler):
         """
         with self.lock:
             index, info = self.sample(storage, batch_size)
+            self._pending.info = None  # no buffer gathers this sample: see _set_sample_names
             data = getattr(storage, "_storage", None)
             if isinstance(data, TensorDictBase):  # select first: gathers only those entries
                 steps = (data if keys is None else data.select(*keys))[index.to(data.device or "cpu")]

@@ -169,7 +169,7 @@ class TrajectoryPairSampler(EpisodeIndex):
         }
         if self.num_members is not None:
             info["member_id"] = episode_id // (2 * self.num_pairs)
-        return index, self._on_storage_device(info, storage)
+        return index, self._sample_info(info, storage)
 
     def sample_pairs(self, storage: Storage, *, keys: list[NestedKey] | None = None) -> TensorDictBase:
         """One sample of pairs, drawn and gathered under :attr:`lock` (safe beside writes that hold it).
