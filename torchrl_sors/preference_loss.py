@@ -1,7 +1,11 @@
-"""The T-REX / Bradley-Terry preference loss of SORS (Memarian, Goo et al., IROS 2021, Eq. 1)."""
+"""The T-REX / Bradley-Terry preference loss of SORS (Memarian, Goo et al., IROS 2021, Eq. 1), and its
+listwise (Plackett-Luce) generalisation to groups of k episodes."""
 
 from __future__ import annotations
 
+import functools
+import itertools
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -17,7 +21,7 @@ from torchrl_sors.chunked_reward import chunked_member_rewards
 from torchrl_sors.onednn_reward import onednn_available, onednn_member_rewards
 from torchrl_sors.reward_ensemble import RewardEnsemble
 
-__all__ = ["PreferenceLoss", "episode_returns", "bradley_terry_loss"]
+__all__ = ["PreferenceLoss", "episode_returns", "bradley_terry_loss", "plackett_luce_loss"]
 
 Kernel = Literal["auto", "onednn", "chunked", "autograd"]
 KERNELS: tuple[str, ...] = ("auto", "onednn", "chunked", "autograd")
@@ -112,6 +116,92 @@ def bradley_terry_loss(returns: torch.Tensor, labels: torch.Tensor) -> torch.Ten
     return F.binary_cross_entropy_with_logits(logits, labels.expand_as(logits), reduction="none")
 
 
+@functools.lru_cache(maxsize=256)
+def _suffix_terms(tied: tuple[bool, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The suffix sets, and their weights, of the tie-averaged Plackett-Luce NLL of one tie pattern.
+
+    ``tied[j]``: positions ``j`` and ``j + 1`` of the true order (best first) have equal returns.
+    Under a uniform ordering of a tie block B (positions ``lo..hi-1``), the episodes left at
+    position ``i`` of it are a uniform random ``(hi - i)``-subset S of B plus all later blocks, so
+    the average of ``sum_i logsumexp(s[suffix_i])`` over the block's ``|B|!`` orderings is
+    ``sum_{S non-empty in B} logsumexp(s[S + later]) / C(|B|, |S|)``: ``2**|B| - 1`` terms, not ``|B|!``.
+    Returns ``mask [M, k]`` (bool) and ``weight [M]`` (float64), on the CPU.
+    """
+    k = len(tied) + 1
+    bounds = [0, *(j + 1 for j, t in enumerate(tied) if not t), k]
+    masks, weights = [], []
+    for lo, hi in itertools.pairwise(bounds):
+        block = range(lo, hi)
+        for size in range(1, hi - lo + 1):
+            for subset in itertools.combinations(block, size):
+                masks.append([j in subset or j >= hi for j in range(k)])
+                weights.append(1.0 / math.comb(hi - lo, size))
+    return torch.tensor(masks, dtype=torch.bool), torch.tensor(weights, dtype=torch.float64)
+
+
+def plackett_luce_loss(
+    pred_returns: torch.Tensor, true_returns: torch.Tensor, *, reduction: Literal["mean", "sum", "none"] = "mean"
+) -> torch.Tensor:
+    """Listwise ranking loss: NLL of each group's order by true return under a Plackett-Luce model.
+
+    Plackett (1975) / Luce (1959): with scores ``s`` (the predicted returns), the probability of an
+    order ``pi`` (best first) of k episodes is ``prod_i exp(s_pi(i)) / sum_{j >= i} exp(s_pi(j))``, and
+    the loss of a group is ``-log P(its order by true return)``: listwise learning to rank
+    (ListMLE, Xia et al., ICML 2008) over whole episodes. Ties in the true returns are averaged over:
+    the loss is the mean NLL over all orderings consistent with them (every order of each tie
+    block), i.e. the cross-entropy against the uniform distribution on those orderings. For k = 2
+    this is exactly :func:`bradley_terry_loss`, the SORS Eq. (1), a tie included (label 0.5). (The
+    NLL of the averaged likelihood instead would be ``log 2`` on a tied pair whatever the scores.)
+
+    Args:
+        pred_returns: ``[..., G, k]`` predicted returns (leading dims, e.g. ensemble members, kept).
+        true_returns: ``[G, k]`` (or ``[..., G, k]``) sparse returns that define each group's order.
+
+    Keyword Args:
+        reduction ("mean" | "sum" | "none"): over groups (and leading dims); "none" gives
+            ``[..., G]``. Defaults to "mean".
+
+    Examples:
+        >>> import torch
+        >>> pred = torch.tensor([[2.0, 0.0, 1.0]])
+        >>> true = torch.tensor([[3.0, 1.0, 2.0]])       # order: episode 0, then 2, then 1
+        >>> round(plackett_luce_loss(pred, true).item(), 4)   # -log(e^2/(e^2+e^1+e^0) * e^1/(e^1+e^0))
+        0.7209
+        >>> R, labels = torch.randn(6), torch.tensor([1.0, 0.5, 0.0])   # k = 2: Bradley-Terry
+        >>> bool(torch.isclose(plackett_luce_loss(R.view(3, 2), R.new_tensor([[1, 0], [0, 0], [0, 1]])),
+        ...                    bradley_terry_loss(R, labels).mean()))
+        True
+    """
+    if reduction not in ("mean", "sum", "none"):
+        raise ValueError(f"plackett_luce_loss: reduction={reduction!r}; expected 'mean', 'sum' or 'none'.")
+    if pred_returns.dim() < 2 or pred_returns.shape[-1] < 2:
+        raise ValueError(
+            f"plackett_luce_loss: pred_returns has shape {tuple(pred_returns.shape)}; expected [..., G, k], k >= 2."
+        )
+    try:
+        true = true_returns.to(pred_returns.device).expand(pred_returns.shape)
+    except RuntimeError:
+        raise ValueError(
+            f"plackett_luce_loss: true_returns of shape {tuple(true_returns.shape)} do not match pred_returns "
+            f"of shape {tuple(pred_returns.shape)}; expected [G, k] or the same shape."
+        ) from None
+    if not torch.isfinite(true).all():
+        raise ValueError("plackett_luce_loss: true_returns must be finite.")
+    k = pred_returns.shape[-1]
+    order = torch.argsort(true.reshape(-1, k), dim=-1, descending=True, stable=True)
+    scores = pred_returns.reshape(-1, k).gather(-1, order)  # best first
+    ranked = true.reshape(-1, k).gather(-1, order)
+    patterns, pattern_of = torch.unique(ranked[:, 1:] == ranked[:, :-1], dim=0, return_inverse=True)
+    lse = scores.new_zeros(scores.shape[0])
+    for p, pattern in enumerate(patterns.tolist()):  # one pass per tie pattern (one without ties)
+        rows = (pattern_of == p).nonzero().squeeze(-1)
+        mask, weight = _suffix_terms(tuple(pattern))
+        s = scores[rows].unsqueeze(-2).masked_fill(~mask.to(scores.device), -math.inf)
+        lse = lse.index_copy(0, rows, s.logsumexp(-1) @ weight.to(scores))
+    loss = (lse - scores.sum(-1)).reshape(pred_returns.shape[:-1])
+    return _reduce(loss, reduction)
+
+
 class PreferenceLoss(LossModule):
     """Bradley-Terry (T-REX) loss on pairs of whole episodes, for any per-step reward model.
 
@@ -144,6 +234,18 @@ class PreferenceLoss(LossModule):
     non-tied pairs that the model (each member) orders as the label) and ``return_gap`` (mean
     absolute difference of the predicted returns of a pair).
 
+    **Listwise ranking** (``group_size=k > 2``): the sample holds groups of k episodes (what
+    :class:`~torchrl_sors.group_sampler.TrajectoryGroupSampler` writes: episodes ``g*k .. g*k+k-1``
+    form group ``g``, each step carries its episode's sparse ``episode_return``; no ``pair_label``),
+    and the loss is :func:`plackett_luce_loss`: the negative log-likelihood of each group's order by
+    sparse return under a Plackett-Luce model (Plackett 1975; Luce 1959) whose scores are the
+    predicted returns, ties averaged over, i.e. listwise rather than pairwise learning to rank. For
+    k = 2 it is the Bradley-Terry loss above (the paper's Eq. 1), which ``group_size=2`` keeps
+    computing from ``pair_label``. Rewards come from the same kernels (``member_id`` routes groups
+    to members as it routes pairs); ``accuracy`` is then the share of the pairs within groups with
+    distinct sparse returns that the model orders right, and ``return_gap`` the mean absolute
+    difference of the predicted returns over those pairs (all pairs of each group).
+
     Args:
         reward_network (RewardEnsemble or TensorDict module): the learned reward (see above).
 
@@ -169,6 +271,8 @@ class PreferenceLoss(LossModule):
             "chunked" on other CPUs and "autograd" elsewhere.
         chunk_size (int): rows per member per chunk of the "chunked" kernel. Defaults to 1024.
         check_finite (bool): raise ``FloatingPointError`` on a non-finite loss. Defaults to True.
+        group_size (int): episodes per group; 2 (default): pairs and Bradley-Terry, > 2: groups
+            and Plackett-Luce (see *Listwise ranking*).
 
     Examples:
         Unit-level reuse, from plain tensors of per-step rewards and episode ids:
@@ -209,6 +313,15 @@ class PreferenceLoss(LossModule):
         Traceback (most recent call last):
         ...
         ValueError: PreferenceLoss: kernel='onednn' needs a RewardEnsemble; ... kernel='auto' or 'autograd'.
+
+        Groups of 3 episodes (two groups), ordered by their sparse ``episode_return``:
+
+        >>> episode_return = torch.tensor([3.0, 1.0, 2.0, 0.0, 0.0, 5.0])
+        >>> episode_id = torch.tensor([0, 0, 1, 2, 3, 4, 4, 5])
+        >>> td = TensorDict(observation=torch.randn(8, 4), action=torch.randn(8, 2), episode_id=episode_id,
+        ...                 episode_return=episode_return[episode_id], batch_size=[8])
+        >>> out = PreferenceLoss(net, group_size=3)(td)
+        >>> out["loss_preference"].backward()
     """
 
     @dataclass
@@ -219,11 +332,13 @@ class PreferenceLoss(LossModule):
             episode_id (NestedKey): the episode of each step.
             pair_label (NestedKey): the label of each step's pair.
             member_id (NestedKey): the ensemble member a step's pair belongs to (optional entry).
+            episode_return (NestedKey): the sparse return of each step's episode (``group_size > 2``).
         """
 
         episode_id: NestedKey = "episode_id"
         pair_label: NestedKey = "pair_label"
         member_id: NestedKey = "member_id"
+        episode_return: NestedKey = "episode_return"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -239,16 +354,25 @@ class PreferenceLoss(LossModule):
         kernel: Kernel = "auto",
         chunk_size: int = 1024,
         check_finite: bool = True,
+        group_size: int = 2,
     ):
         super().__init__()
+        if isinstance(group_size, bool) or not isinstance(group_size, int) or group_size < 2:
+            raise ValueError(
+                f"PreferenceLoss: group_size={group_size!r} must be an integer >= 2 (2: pairs, Bradley-Terry; "
+                "more: groups, Plackett-Luce)."
+            )
+        self.group_size = group_size
         if not 0.0 < discount <= 1.0:
             raise ValueError(f"PreferenceLoss: discount={discount!r} must be in (0, 1].")
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"PreferenceLoss: reduction={reduction!r}; expected 'mean', 'sum' or 'none'.")
         if precision not in ("fp32", "bf16"):
             raise ValueError(f"PreferenceLoss: precision={precision!r}; expected 'fp32' or 'bf16'.")
-        if num_episodes is not None and (num_episodes < 2 or num_episodes % 2):
-            raise ValueError(f"PreferenceLoss: num_episodes={num_episodes!r} must be a positive even number.")
+        if num_episodes is not None and (num_episodes < group_size or num_episodes % group_size):
+            raise ValueError(
+                f"PreferenceLoss: num_episodes={num_episodes!r} must be a positive multiple of group_size={group_size}."
+            )
         # A plain submodule (no functional copy): its parameters are the ones RewardRelabel reads.
         self.reward_network = reward_network
         self.discount = discount
@@ -285,7 +409,8 @@ class PreferenceLoss(LossModule):
     @property
     def in_keys(self):
         keys = self.tensor_keys
-        return [*self.reward_network.in_keys, keys.episode_id, keys.pair_label]
+        label = keys.pair_label if self.group_size == 2 else keys.episode_return
+        return [*self.reward_network.in_keys, keys.episode_id, label]
 
     @property
     def out_keys(self):
@@ -343,29 +468,44 @@ class PreferenceLoss(LossModule):
     def _entry(self, tensordict: TensorDictBase, key: NestedKey, what: str) -> torch.Tensor:
         value = tensordict.get(key, None)
         if value is None:
+            source = (
+                "TrajectoryPairSampler writes 'episode_id' and 'pair_label' into every pair sample "
+                "(pair_rb.sample() or sampler.sample_pairs())"
+                if self.group_size == 2
+                else f"TrajectoryGroupSampler(group_size={self.group_size}) writes 'episode_id' and "
+                "'episode_return' into every group sample (group_rb.sample() or sampler.sample_groups())"
+            )
             raise KeyError(
-                f"PreferenceLoss: the sample has no {key!r} entry ({what}). TrajectoryPairSampler writes "
-                f"'episode_id' and 'pair_label' into every pair sample (pair_rb.sample() or "
-                f"sampler.sample_pairs()); name yours with loss.set_keys(...). Entries present: "
-                f"{sorted(map(str, tensordict.keys(True, True)))}."
+                f"PreferenceLoss: the sample has no {key!r} entry ({what}). {source}; name yours with "
+                f"loss.set_keys(...). Entries present: {sorted(map(str, tensordict.keys(True, True)))}."
             )
         return value
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        keys = self.tensor_keys
+        keys, k = self.tensor_keys, self.group_size
         episode_id = self._entry(tensordict, keys.episode_id, "each step's episode").reshape(-1)
         if episode_id.is_floating_point() or episode_id.dtype == torch.bool:
             raise TypeError(f"PreferenceLoss: {keys.episode_id!r} must be an integer tensor, got {episode_id.dtype}.")
-        step_label = self._entry(tensordict, keys.pair_label, "each step's pair label").reshape(-1)
-        bad = ~((step_label >= 0) & (step_label <= 1))  # NaN is bad too
-        if bad.any():
-            raise ValueError(
-                f"PreferenceLoss: {keys.pair_label!r} must lie in [0, 1] (1: the pair's first episode "
-                f"preferred, 0: the second, 0.5: a tie); got {step_label[bad].unique().tolist()[:5]}."
-            )
+        if k == 2:
+            step_label = self._entry(tensordict, keys.pair_label, "each step's pair label").reshape(-1)
+            bad = ~((step_label >= 0) & (step_label <= 1))  # NaN is bad too
+            if bad.any():
+                raise ValueError(
+                    f"PreferenceLoss: {keys.pair_label!r} must lie in [0, 1] (1: the pair's first episode "
+                    f"preferred, 0: the second, 0.5: a tie); got {step_label[bad].unique().tolist()[:5]}."
+                )
+        else:
+            step_return = self._entry(tensordict, keys.episode_return, "each step's episode return").reshape(-1)
+            step_return = step_return.to(torch.float64)
+            if step_return.numel() != episode_id.numel() or not torch.isfinite(step_return).all():
+                raise ValueError(
+                    f"PreferenceLoss: {keys.episode_return!r} must hold one finite value per step "
+                    f"({episode_id.numel()} steps); got {step_return.numel()} values."
+                )
         num_episodes = self.num_episodes if self.num_episodes is not None else int(episode_id.max()) + 1
-        if num_episodes % 2:
-            raise ValueError(f"PreferenceLoss: got {num_episodes} episodes; pairs need an even number.")
+        if num_episodes % k:
+            what = "pairs need an even number" if k == 2 else f"groups of group_size={k} need a multiple of {k}"
+            raise ValueError(f"PreferenceLoss: got {num_episodes} episodes; {what}.")
         member = tensordict.get(keys.member_id, None)
         if self.is_ensemble:
             x = self.reward_network.inputs(tensordict).reshape(episode_id.numel(), -1)
@@ -373,24 +513,39 @@ class PreferenceLoss(LossModule):
         else:
             if member is not None:
                 raise ValueError(
-                    f"PreferenceLoss: the sample has a {keys.member_id!r} entry (per-member pairs, from "
-                    f"TrajectoryPairSampler(num_members=...)), but a {type(self.reward_network).__name__} "
+                    f"PreferenceLoss: the sample has a {keys.member_id!r} entry (per-member pairs or groups, "
+                    f"from a sampler's num_members=...), but a {type(self.reward_network).__name__} "
                     "has no members to route them to (only RewardEnsemble does). Draw pairs with "
                     f"num_members=None, or drop the entry (td.exclude({keys.member_id!r})) to train on "
                     "every pair as one set."
                 )
             rewards = module_step_rewards(self.reward_network, tensordict, (episode_id.numel(),), "PreferenceLoss")
         returns = episode_returns(rewards, episode_id, num_episodes, discount=self.discount)
-        step_label = step_label.to(returns.dtype)
-        labels = step_label.new_zeros(num_episodes // 2).scatter_(0, episode_id // 2, step_label)
-        loss = bradley_terry_loss(returns, labels)
+        if k == 2:
+            step_label = step_label.to(returns.dtype)
+            labels = step_label.new_zeros(num_episodes // 2).scatter_(0, episode_id // 2, step_label)
+            loss = bradley_terry_loss(returns, labels)
+        else:
+            true = step_return.new_zeros(num_episodes).scatter_(0, episode_id, step_return)
+            if not torch.equal(true[episode_id], step_return):
+                raise ValueError(f"PreferenceLoss: {keys.episode_return!r} differs between steps of one episode.")
+            true = true.view(-1, k)  # [G, k]
+            groups = returns.unflatten(-1, (-1, k))  # [..., G, k]
+            loss = plackett_luce_loss(groups, true, reduction="none")
         if self.check_finite and not torch.isfinite(loss).all():
             raise FloatingPointError(f"PreferenceLoss: non-finite loss (predicted returns {returns.detach()}).")
         with torch.no_grad():
-            pairs = returns.unflatten(-1, (-1, 2))
-            gap = pairs[..., 0] - pairs[..., 1]
-            decided = (labels != 0.5).expand_as(gap)
-            correct = ((gap > 0) == (labels > 0.5)) & decided
+            if k == 2:
+                pairs = returns.unflatten(-1, (-1, 2))
+                gap = pairs[..., 0] - pairs[..., 1]
+                decided = (labels != 0.5).expand_as(gap)
+                correct = ((gap > 0) == (labels > 0.5)) & decided
+            else:  # every pair (i < j) within each group
+                i, j = torch.triu_indices(k, k, 1, device=returns.device)
+                gap = groups[..., i] - groups[..., j]  # [..., G, k(k-1)/2]
+                true_gap = true[:, i] - true[:, j]
+                decided = (true_gap != 0).expand_as(gap)
+                correct = ((gap > 0) == (true_gap > 0)) & decided
             accuracy = correct.sum() / decided.sum().clamp_min(1)
         return TensorDict(
             loss_preference=_reduce(loss, self.reduction),
