@@ -9,6 +9,7 @@ from torchrl_sors.preference_loss import PreferenceLoss, bradley_terry_loss, epi
 from torchrl_sors.reward_ensemble import REWARD_PRESETS, RewardEnsemble
 from torchrl_sors.reward_learner import RewardLearner
 from torchrl_sors.reward_relabel import RewardRelabel
+from torchrl_sors.rrd import EpisodeSubsetSampler, ReturnDecompositionLoss
 
 __version__ = "0.1.0"
 
@@ -27,4 +28,6 @@ __all__ = [
     "CompleteEpisodes",
     "EpisodeStepSampler",
     "GuidanceReward",
+    "EpisodeSubsetSampler",
+    "ReturnDecompositionLoss",
 ]
