@@ -49,7 +49,8 @@ def _phases() -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="Hopper-v5")
-    parser.add_argument("--algo", default="sors", choices=["sors", "sac", "sac_dense"])
+    parser.add_argument("--algo", default="sors", choices=["sors", "sac", "sac_dense", "none"],
+                        help="the shorthand; 'none' with reward.source=... agent=... overrides")  # fmt: skip
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--steps", type=int, default=3000, help="timed env steps")
     parser.add_argument("overrides", nargs="*")
@@ -59,7 +60,7 @@ def main() -> None:
         OmegaConf.structured(TrainConfig),
         {
             "env": {"name": args.env.split("-")[0].lower(), "id": args.env},
-            "algo": args.algo,
+            "algo": None if args.algo == "none" else args.algo,
             "num_threads": args.threads,
             "total_steps": warmup + 100 + args.steps,
             "eval_interval": 10**9,

@@ -3,6 +3,7 @@
 # defaults are the paper's schedule with the authors' released code where the two differ.
 defaults:
   - train_schema
+  - reward: null  # reward=sors|rrd|ircr|delayed|dense (conf/reward/); null: from algo
   - override hydra/launcher: sors_joblib  # conf/hydra/launcher/sors_joblib.yaml: joblib, n_jobs=2
   - _self_
 

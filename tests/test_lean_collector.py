@@ -14,6 +14,7 @@ from torchrl_sors.trainer import Trainer
 
 
 def _policy(env):
+    torch.manual_seed(0)  # the same weights whatever ran before
     actor, *_ = make_sac(env, SACConfig(hidden_sizes=[64, 64], qvalue_lr=1e-3), reward_key="reward")
     spec = env.action_spec_unbatched
     return TanhNormalSampler(actor.module[0].module, spec.space.low, spec.space.high)
@@ -66,7 +67,7 @@ def test_unsupported_envs_are_refused_naming_what_differs():
     parallel = make_env(EnvConfig(name="hopper", id="Hopper-v5", num_envs=2), seed=0)
     assert "over ParallelEnv" in unsupported(parallel)
     env = make_env(EnvConfig(name="hopper", id="Hopper-v5"), seed=0)
-    with pytest.raises(TypeError, match="TanhNormalSampler"):
+    with pytest.raises(TypeError, match="act\\(observation\\)"):
         LeanCollector(env, lambda td: td, frames_per_batch=10, total_frames=10)
     with pytest.raises(ValueError, match="frames_per_batch=0"):
         LeanCollector(env, _policy(env), frames_per_batch=0, total_frames=10)

@@ -49,6 +49,30 @@ def test_smoke_run_updates_reward_and_sac_and_writes_logs_and_checkpoint(tmp_pat
     assert list((run_dir / "wandb").glob("offline-run-*"))  # wandb offline by default
 
 
+def test_reward_and_agent_choices_run_and_sweep_into_named_dirs_and_one_plot(tmp_path):
+    """reward=/agent= through the CLI: a sweep over two pairs, then the plot puts both on one figure."""
+    sweep = tmp_path / "sweep"
+    train(
+        "-m", *SMOKE, "reward=rrd,ircr", "agent=td3", "logger.wandb=disabled", f"hydra.sweep.dir={sweep}",
+        cwd=tmp_path, timeout=400,
+    )  # fmt: skip
+    runs = sorted(p.name for p in sweep.iterdir() if (p / "checkpoints" / "latest").exists())
+    assert runs == ["0_hopper_rrd_td3_seed0", "1_hopper_ircr_td3_seed0"]
+    saved = OmegaConf.load(sweep / runs[0] / "config.yaml")
+    assert (saved.reward.source, saved.agent, saved.algo) == ("rrd", "td3", None)
+    assert scalars(sweep / runs[0], "counters/reward_updates")[-1][1] >= 1
+    for run in runs:
+        assert scalars(sweep / run, "counters/sac_updates")[-1][1] >= 1
+        assert scalars(sweep / run, "td3/loss_qvalue")
+    out = subprocess.run(
+        [sys.executable, "-m", "torchrl_sors.plot", str(sweep), "--out", str(tmp_path / "fig.png")],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    table = (tmp_path / "fig.md").read_text()
+    assert "rrd_td3" in table or "RRD" in table
+
+
 def test_sigkill_then_resume_continues_to_the_end_with_one_log(tmp_path):
     run_dir = tmp_path / "run"
     args = [*SMOKE, "total_steps=3000", "logger.wandb=disabled", f"hydra.run.dir={run_dir}"]

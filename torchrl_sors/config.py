@@ -19,13 +19,47 @@ from omegaconf import MISSING
 from torchrl_sors.onednn_reward import native_bf16_matmul, onednn_available
 from torchrl_sors.preference_loss import KERNELS
 
-__all__ = ["Algo", "Preset", "EnvConfig", "SACConfig", "RewardConfig", "LoggerConfig", "TrainConfig", "apply_preset"]
+__all__ = [
+    "Algo",
+    "Agent",
+    "RewardSource",
+    "TD3Config",
+    "run_label",
+    "Preset",
+    "EnvConfig",
+    "SACConfig",
+    "RewardConfig",
+    "LoggerConfig",
+    "TrainConfig",
+    "apply_preset",
+]
 
 
 class Algo(str, Enum):
     sors = "sors"  # SAC on the learned reward r_theta
     sac = "sac"  # SAC on the delayed env reward
     sac_dense = "sac_dense"  # SAC on the true dense reward (the oracle line of the paper)
+
+
+class RewardSource(str, Enum):
+    sors = "sors"  # r_theta learned from episode preferences (this paper)
+    rrd = "rrd"  # r_theta learned by randomized return decomposition (Ren et al., ICLR 2022)
+    ircr = "ircr"  # IRCR guidance rewards: normalised episode returns (Gangwani et al., NeurIPS 2020)
+    delayed = "delayed"  # the delayed env reward
+    dense = "dense"  # the true dense reward (an oracle)
+
+
+class Agent(str, Enum):
+    sac = "sac"
+    td3 = "td3"
+
+
+#: The paper's shorthand: ``algo`` is a reward source and an agent.
+ALGOS = {
+    "sors": (RewardSource.sors, Agent.sac),
+    "sac": (RewardSource.delayed, Agent.sac),
+    "sac_dense": (RewardSource.dense, Agent.sac),
+}
 
 
 class Preset(str, Enum):
@@ -82,7 +116,26 @@ class SACConfig:
 
 
 @dataclass
+class TD3Config:
+    """TD3's own settings (Fujimoto et al., 2018); the schedule, batch size, gamma and polyak are ``sac.*``'s."""
+
+    hidden_sizes: list[int] = field(default_factory=lambda: [256, 256])
+    actor_lr: float = 1e-3
+    qvalue_lr: float = 1e-3
+    exploration_noise: float = 0.1  # std of the Gaussian added to collected actions, in half-ranges
+    policy_noise: float = 0.2  # target policy smoothing
+    noise_clip: float = 0.5
+    policy_delay: int = 2  # Q-updates per actor (and target) update
+
+    def __post_init__(self):
+        _positive(self, "actor_lr", "qvalue_lr", "policy_delay")
+        _positive(self, "exploration_noise", "policy_noise", "noise_clip", allow_zero=True)
+
+
+@dataclass
 class RewardConfig:
+    # what SAC/TD3 learn from (``reward=NAME`` picks conf/reward/NAME.yaml); None: from ``algo``
+    source: RewardSource | None = None
     arch: Preset | None = None  # reward-net architecture; None: same as the run's preset
     num_members: int = 4
     update_every: int = 1000  # env steps between reward updates
@@ -98,8 +151,16 @@ class RewardConfig:
     kernel: str = "auto"  # auto | onednn | chunked | autograd (how the reward SGD step runs; see PreferenceLoss)
     chunk_size: int = 1024  # rows per member per chunk of kernel=chunked
     concurrent: bool = False  # reward rounds on a background thread, SAC one round staler (2-core CPUs)
+    # reward=rrd: episodes per least-squares batch, steps drawn from each (|I|), net size; one round
+    # of sac.updates_per_round steps of rrd_lr before each agent round
+    rrd_episodes: int = 4
+    rrd_subset_size: int = 64
+    rrd_hidden_sizes: list[int] = field(default_factory=lambda: [256, 256])
+    rrd_lr: float = 3e-4
 
     def __post_init__(self):
+        self.source = None if self.source is None else RewardSource(self.source)
+        _positive(self, "rrd_episodes", "rrd_subset_size", "rrd_lr")
         if self.precision not in ("fp32", "bf16", "auto"):
             raise ValueError(f"config: reward.precision={self.precision!r}; expected fp32, bf16 or auto.")
         self.arch = None if self.arch is None else Preset(self.arch)
@@ -128,7 +189,10 @@ class LoggerConfig:
 @dataclass
 class TrainConfig:
     env: EnvConfig = MISSING  # chosen with +env=NAME
-    algo: Algo = Algo.sors
+    # the paper's shorthand for reward.source + agent (sors: sors+sac, sac: delayed+sac, sac_dense:
+    # dense+sac); None: from reward.source and agent (default sors + sac)
+    algo: Algo | None = None
+    agent: Agent | None = None  # sac | td3; None: from algo (sac)
     preset: Preset = Preset.released
     seed: int = 0
     total_steps: int = 1_000_000
@@ -150,10 +214,14 @@ class TrainConfig:
     resume: str | None = None  # a run directory to continue
     sac: SACConfig = field(default_factory=SACConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
+    td3: TD3Config = field(default_factory=TD3Config)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
 
     def __post_init__(self):
-        self.algo, self.preset = Algo(self.algo), Preset(self.preset)
+        self.preset = Preset(self.preset)
+        self.algo = None if self.algo is None else Algo(self.algo)
+        self.agent = None if self.agent is None else Agent(self.agent)
+        _resolve_algo(self)
         _positive(self, "total_steps", "eval_interval", "eval_episodes", "checkpoint_interval")
         if self.num_threads is not None:
             _positive(self, "num_threads")
@@ -177,6 +245,37 @@ class TrainConfig:
                 f"config: sac.update_every={self.sac.update_every} must be a multiple of "
                 f"env.num_envs={self.env.num_envs}."
             )
+
+
+def _resolve_algo(cfg: TrainConfig) -> None:
+    """Fills ``reward.source`` and ``agent`` from ``algo`` (or ``algo`` from them, where a shorthand
+    names the pair); refuses an ``algo`` that contradicts an explicit ``reward=`` or ``agent=``."""
+    if cfg.algo is not None:
+        source, agent = ALGOS[cfg.algo.value]
+        if cfg.reward.source not in (None, source) or cfg.agent not in (None, agent):
+            raise ValueError(
+                f"config: algo={cfg.algo.value} means reward={source.value} agent={agent.value}, but "
+                f"reward={getattr(cfg.reward.source, 'value', None)} agent={getattr(cfg.agent, 'value', None)} "
+                "were given; drop algo= to choose reward= and agent= freely."
+            )
+        cfg.reward.source, cfg.agent = source, agent
+        return
+    cfg.reward.source = cfg.reward.source or RewardSource.sors
+    cfg.agent = cfg.agent or Agent.sac
+    names = {pair: name for name, pair in ALGOS.items()}
+    cfg.algo = Algo(names[(cfg.reward.source, cfg.agent)]) if (cfg.reward.source, cfg.agent) in names else None
+
+
+def run_label(cfg) -> str:
+    """``sors``, ``sac``, ``sac_dense`` (the shorthand where one names the pair) or ``SOURCE_AGENT``."""
+    algo, source, agent = cfg.algo, cfg.reward.source, cfg.agent
+    if algo is None and source is None and agent is None:
+        return "sors"
+    if algo is not None and (source is None or agent is None):
+        return Algo(algo).value
+    source, agent = RewardSource(source or "sors"), Agent(agent or "sac")
+    names = {pair: name for name, pair in ALGOS.items()}
+    return names.get((source, agent), f"{source.value}_{agent.value}")
 
 
 def apply_preset(cfg: TrainConfig) -> TrainConfig:
@@ -218,7 +317,7 @@ def default_threads(cfg: TrainConfig, *, jobs: int = 1) -> int:
     if jobs < 0:  # joblib's convention: -1 all cores, -2 all but one, ...
         jobs = max(1, cores + 1 + jobs)
     threads = max(1, cores // max(1, jobs))
-    if cfg.algo == Algo.sors and cfg.reward.concurrent:
+    if cfg.reward.source == RewardSource.sors and cfg.reward.concurrent:
         threads = max(1, threads // 2)
     if cfg.async_collection:  # the collector's worker process takes a core
         threads = max(1, threads - 1)

@@ -7,7 +7,6 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs import Compose, DoubleToFloat, GymEnv, RewardSum, StepCounter, TransformedEnv
 
-from torchrl_sors.agent import TanhNormalSampler
 from torchrl_sors.delayed_reward import DelayedReward
 
 __all__ = ["LeanCollector"]
@@ -69,7 +68,8 @@ class LeanCollector:
 
     Args:
         env (TransformedEnv): ``make_env(cfg, seed=...)`` with ``num_envs=1``.
-        policy (TanhNormalSampler): the collection policy; its actions are drawn (SAC's exploration).
+        policy (TanhNormalSampler or GaussianExploration): the collection policy, called as
+            ``policy.act(observation)`` (an exploring action, as the Collector's RANDOM exploration).
 
     Keyword Args:
         frames_per_batch (int): env steps per batch.
@@ -97,7 +97,7 @@ class LeanCollector:
     def __init__(
         self,
         env: TransformedEnv,
-        policy: TanhNormalSampler,
+        policy,
         *,
         frames_per_batch: int,
         total_frames: int,
@@ -106,8 +106,11 @@ class LeanCollector:
         why = unsupported(env)
         if why is not None:
             raise ValueError(f"LeanCollector: {why}. Use TorchRL's Collector (collection=torchrl) for this env.")
-        if not isinstance(policy, TanhNormalSampler):
-            raise TypeError(f"LeanCollector: policy must be a TanhNormalSampler, got {type(policy).__name__}.")
+        if not callable(getattr(policy, "act", None)):
+            raise TypeError(
+                f"LeanCollector: the policy needs an act(observation) -> action method (TanhNormalSampler, "
+                f"GaussianExploration); got {type(policy).__name__}."
+            )
         if frames_per_batch < 1 or total_frames < 0:
             raise ValueError(
                 f"LeanCollector: frames_per_batch={frames_per_batch} must be > 0, total_frames={total_frames} >= 0."

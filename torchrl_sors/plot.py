@@ -27,11 +27,29 @@ from pathlib import Path
 import numpy as np
 from omegaconf import OmegaConf
 
+from torchrl_sors.config import run_label
+
 __all__ = ["Run", "load_runs", "aggregate", "table", "plot", "main"]
 
 CSV = Path("logs", "scalars", "eval", "true_return.csv")
-LABELS = {"sors": "SORS", "sac": "SAC (delayed reward)", "sac_dense": "SAC (dense reward)"}
-COLORS = {"sors": "tab:red", "sac": "tab:blue", "sac_dense": "tab:green"}
+LABELS = {
+    "sors": "SORS",
+    "sac": "SAC (delayed reward)",
+    "sac_dense": "SAC (dense reward)",
+    "rrd_sac": "RRD + SAC",
+    "ircr_sac": "IRCR + SAC",
+    "sors_td3": "SORS + TD3",
+    "delayed_td3": "TD3 (delayed reward)",
+}
+COLORS = {
+    "sors": "tab:red",
+    "sac": "tab:blue",
+    "sac_dense": "tab:green",
+    "rrd_sac": "tab:purple",
+    "ircr_sac": "tab:orange",
+    "sors_td3": "tab:brown",
+    "delayed_td3": "tab:gray",
+}
 
 
 @dataclass
@@ -66,9 +84,10 @@ def load_runs(paths) -> list[Run]:
     runs = []
     for d in sorted(d for d in dirs if (d / CSV).is_file()):
         cfg = OmegaConf.load(d / "config.yaml")
-        meta = {key: OmegaConf.select(cfg, key) for key in ("env.name", "algo", "seed")}
+        meta = {key: OmegaConf.select(cfg, key) for key in ("env.name", "seed")}
         if None in meta.values():
-            raise ValueError(f"{d / 'config.yaml'} lacks one of env.name, algo, seed: {meta}")
+            raise ValueError(f"{d / 'config.yaml'} lacks one of env.name, seed: {meta}")
+        meta["algo"] = run_label(cfg)  # the shorthand (sors, sac, sac_dense) or SOURCE_AGENT
         steps, returns = _read_csv(d / CSV)
         if len(steps) == 0:
             warnings.warn(f"skipping {d}: no evaluations in {CSV} yet", stacklevel=2)

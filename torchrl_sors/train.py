@@ -1,4 +1,7 @@
-"""Command line: ``python -m torchrl_sors.train +env=hopper [algo=sors|sac|sac_dense] [key=value ...]``.
+"""Command line: ``python -m torchrl_sors.train +env=hopper [algo=A | reward=R agent=A] [key=value ...]``.
+
+``reward=sors|rrd|ircr|delayed|dense`` (conf/reward/) picks what the agent learns from and
+``agent=sac|td3`` the learner; ``algo`` is the paper's shorthand for three of the pairs.
 
 Examples::
 
@@ -7,6 +10,7 @@ Examples::
     python -m torchrl_sors.train +env=hopper env.delay=null          # episodic reward
     python -m torchrl_sors.train resume=outputs/hopper/sors/seed0_...  # continue a run
     python -m torchrl_sors.train -m seed=0,1,2 algo=sors,sac +env=hopper   # joblib sweep
+    python -m torchrl_sors.train +env=hopper reward=rrd agent=sac   # RRD's reward, SAC
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_sors.checkpoint import CheckpointError
-from torchrl_sors.config import TrainConfig, apply_preset, available_cores, default_threads, register_configs
+from torchrl_sors.config import TrainConfig, apply_preset, available_cores, default_threads, register_configs, run_label
 
 CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
 ENV_CHOICES = sorted(p.stem for p in (Path(CONF_DIR) / "env").glob("*.yaml"))
@@ -45,7 +49,7 @@ def _run_name(sep: str, *, _root_) -> str:
         env = "resumed"
     else:
         env = "noenv"  # resolve_config stops this run
-    return sep.join([env, _root_.algo.value, f"seed{_root_.seed}"])
+    return sep.join([env, run_label(_root_), f"seed{_root_.seed}"])
 
 
 OmegaConf.register_new_resolver("sors_run_name", _run_name)

@@ -19,10 +19,12 @@ from pathlib import Path
 
 import torch
 from omegaconf import OmegaConf
+from tensordict.nn import TensorDictModule
 from torchrl._utils import timeit
 from torchrl.collectors import AsyncCollector, Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import ExplorationType, set_exploration_type
+from torchrl.modules import MLP
 from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
 
@@ -36,10 +38,11 @@ from torchrl_sors.checkpoint import (
     set_rng_state,
 )
 from torchrl_sors.compiled_sac import METRICS, CompiledSACUpdate
-from torchrl_sors.config import Algo, TrainConfig, default_threads
+from torchrl_sors.config import ALGOS, Agent, RewardSource, TrainConfig, default_threads, run_label
 from torchrl_sors.diagnostics import kendall_tau
 from torchrl_sors.envs import make_env
 from torchrl_sors.heap import keep_freed_memory
+from torchrl_sors.ircr import EpisodeStepSampler, GuidanceReward
 from torchrl_sors.lean_collector import LeanCollector
 from torchrl_sors.lean_collector import unsupported as lean_unsupported
 from torchrl_sors.pair_sampler import TrajectoryPairSampler
@@ -47,10 +50,19 @@ from torchrl_sors.preference_loss import PreferenceLoss, episode_returns
 from torchrl_sors.reward_ensemble import RewardEnsemble
 from torchrl_sors.reward_learner import RewardLearner
 from torchrl_sors.reward_relabel import RewardRelabel
+from torchrl_sors.rrd import EpisodeSubsetSampler, ReturnDecompositionLoss
+from torchrl_sors.td3_agent import TD3Agent
 
 __all__ = ["Trainer", "NonFiniteError"]
 
-REWARD_KEY = {Algo.sors: "learned_reward", Algo.sac: "reward", Algo.sac_dense: "dense_reward"}
+#: What the agent learns from, per reward source (the env reward is never overwritten).
+REWARD_KEY = {
+    RewardSource.sors: "learned_reward",
+    RewardSource.rrd: "learned_reward",
+    RewardSource.ircr: "guidance_reward",
+    RewardSource.delayed: "reward",
+    RewardSource.dense: "dense_reward",
+}
 # Policy outputs and the transforms' running state: no update reads them from the buffer, and
 # leaving them out makes every sample gather ~1/3 less (SAC batches and 80k-row pair batches alike).
 NOT_STORED = tuple(
@@ -58,6 +70,10 @@ NOT_STORED = tuple(
     for prefix in ((), ("next",))
     for key in ("episode_reward", "episode_dense_reward", "delayed_reward_sum", "delayed_reward_steps")
 ) + ("loc", "scale")
+
+
+#: What RRD's sampler adds per step (the loss reads them).
+RRD_INFO = ("episode_id", "episode_return", "episode_length", "subset_size")
 
 
 class NonFiniteError(FloatingPointError):
@@ -82,7 +98,10 @@ class Trainer:
 
     def __init__(self, cfg: TrainConfig, run_dir: Path):
         self.cfg, self.run_dir = cfg, Path(run_dir)
-        self.sors = cfg.algo == Algo.sors
+        self.source = cfg.reward.source
+        self.sors, self.rrd, self.ircr = (
+            self.source == s for s in (RewardSource.sors, RewardSource.rrd, RewardSource.ircr)
+        )
         torch.set_num_threads(cfg.num_threads or default_threads(cfg))
         torch.set_flush_denormal(cfg.flush_denormal)  # this thread's; RewardLearner sets its own
         if cfg.keep_freed_memory:
@@ -91,18 +110,30 @@ class Trainer:
         device = cfg.device
         self.env = make_env(cfg.env, seed=cfg.seed, device=device)
         self.eval_env = make_env(cfg.env, seed=cfg.seed + 1_000_003, num_envs=1, device=device)
-        self.actor, self.sac_loss, self.update_loss, self.sac_optim, self.target_update = make_sac(
-            self.env, cfg.sac, reward_key=REWARD_KEY[cfg.algo], device=device, compile=cfg.compile
-        )
-        # Collection writes the actor's actions without building its TanhNormal (the same numbers).
-        spec = self.env.action_spec_unbatched.to(device)
-        self.collect_policy = TanhNormalSampler(self.actor.module[0].module, spec.space.low, spec.space.high)
-        self.sac_step = None  # sac.impl=compiled: one compiled program per update
-        if cfg.sac.impl == "compiled":
-            self.sac_step = CompiledSACUpdate(self.update_loss, self.sac_optim, polyak=cfg.sac.polyak)
-        # One storage for SAC transitions and SORS episodes: every step is held once.
+        reward_key = REWARD_KEY[self.source]
+        self.td3, self.sac_loss, self.sac_step = None, None, None  # sac.impl=compiled: one program per update
+        if cfg.agent == Agent.td3:
+            self.td3 = TD3Agent(self.env, cfg.td3, cfg.sac, reward_key=reward_key, device=device)
+            self.actor, self.collect_policy = self.td3.actor, self.td3.collect_policy
+        else:
+            self.actor, self.sac_loss, self.update_loss, self.sac_optim, self.target_update = make_sac(
+                self.env, cfg.sac, reward_key=reward_key, device=device, compile=cfg.compile
+            )
+            # Collection writes the actor's actions without building its TanhNormal (the same numbers).
+            spec = self.env.action_spec_unbatched.to(device)
+            self.collect_policy = TanhNormalSampler(self.actor.module[0].module, spec.space.low, spec.space.high)
+            if cfg.sac.impl == "compiled":
+                self.sac_step = CompiledSACUpdate(self.update_loss, self.sac_optim, polyak=cfg.sac.polyak)
+        # One storage for the agent's transitions and the reward learner's episodes: every step held once.
         self.storage = LazyTensorStorage(cfg.buffer_size, device=device)
-        self.sac_rb = TensorDictReplayBuffer(storage=self.storage)  # batch sizes given per sample
+        if self.ircr:  # the agent's batches: steps of complete episodes, rewarded by their return
+            self.ircr_sampler = EpisodeStepSampler()
+            self.sac_rb = TensorDictReplayBuffer(storage=self.storage, sampler=self.ircr_sampler)
+            self.sac_rb.append_transform(GuidanceReward(self.ircr_sampler))
+        else:
+            self.sac_rb = TensorDictReplayBuffer(storage=self.storage)  # batch sizes given per sample
+        if self.rrd:
+            self._build_rrd()
         if self.sors:
             rc = cfg.reward
             # The labels order episodes by the same (discounted or not) return as the loss: Eq. (1).
@@ -146,7 +177,7 @@ class Trainer:
             )
             self.reward_net = self.reward_learner.reward_net  # relabels; a copy of the trained net if concurrent
             self.sac_rb.append_transform(RewardRelabel(self.reward_net))  # fresh r_theta on every batch
-        self.env_steps = self.sac_updates = self.reward_updates = self.episodes = 0
+        self.env_steps = self.sac_updates = self.reward_updates = self.episodes = 0  # sac_updates: the agent's
         self.wall_before = 0.0  # training seconds of earlier sessions of a resumed run
         self._wall_start = time.perf_counter()
         self.wandb_id = uuid.uuid4().hex[:8]
@@ -163,8 +194,8 @@ class Trainer:
     # ---- the loop ------------------------------------------------------------------------------
     def train(self) -> dict[str, float]:
         cfg = self.cfg
-        if self.sors:  # a new collector restarts the env and its trajectory ids: open episodes never end
-            self.pairs.drop_open_episodes()
+        for index in self._episode_indexes():  # a new collector restarts its trajectory ids
+            index.drop_open_episodes()  # open episodes never end
         collector = self._make_collector()
         self._first_sac_update = self.sac_updates
         bar = tqdm(total=cfg.total_steps, initial=self.env_steps, unit="step", disable=not cfg.logger.progress)
@@ -180,9 +211,11 @@ class Trainer:
                 learning = self.env_steps >= cfg.warmup_steps
                 if pairs_ready and learning and _crossed(before, self.env_steps, cfg.reward.update_every):
                     self._update_reward()  # timed inside: reward_update (the rounds), reward_wait
-                if learning and (self.reward_updates > 0 or not self.sors):
+                if self.rrd and learning and self.rrd_sampler.ready:
+                    self._update_rrd(diagnose=_crossed(before, self.env_steps, cfg.reward.update_every))
+                if learning and self._agent_ready():
                     with timeit("sac_update"):
-                        self._update_sac()
+                        self._update_td3() if self.td3 is not None else self._update_sac()
                 collector.update_policy_weights_()
                 self._periodic(before)
                 bar.update(batch.numel())
@@ -221,6 +254,17 @@ class Trainer:
             self.sac_step.bind()  # TorchRL may have moved the policy's parameters to shared memory
         return collector
 
+    def _episode_indexes(self) -> list:
+        """The episode bookkeepings over the storage (pair sampler, RRD's or IRCR's sampler)."""
+        names = ("pairs", "rrd_sampler", "ircr_sampler")
+        return [getattr(self, n) for n in names if getattr(self, n, None) is not None]
+
+    def _agent_ready(self) -> bool:
+        """A learned reward must exist (one reward update), IRCR's a complete episode."""
+        if self.sors or self.rrd:
+            return self.reward_updates > 0
+        return self.ircr_sampler.ready if self.ircr else True
+
     def _lean_collection(self) -> bool:
         """``collection=lean`` (refused with the reason where it cannot step this env) or ``auto``."""
         why = lean_unsupported(self.env)
@@ -242,6 +286,52 @@ class Trainer:
                 self.save()
 
     # ---- updates -------------------------------------------------------------------------------
+    def _build_rrd(self) -> None:
+        """reward=rrd: an MLP r_theta(s, a) fitted by randomized return decomposition (Ren et al.,
+        ICLR 2022) on step subsets of stored complete episodes, relabelling every agent batch."""
+        rc = self.cfg.reward
+        self.rrd_sampler = EpisodeSubsetSampler(subset_size=rc.rrd_subset_size)
+        self.rrd_rb = TensorDictReplayBuffer(storage=self.storage, sampler=self.rrd_sampler, batch_size=rc.rrd_episodes)
+        mlp = MLP(
+            out_features=1, num_cells=list(rc.rrd_hidden_sizes), activation_class=torch.nn.ReLU, device=self.cfg.device
+        )
+        self.reward_net = TensorDictModule(mlp, in_keys=["observation", "action"], out_keys=["learned_reward"])
+        with torch.no_grad():
+            self.reward_net(self.env.fake_tensordict().to(self.cfg.device))  # initialise the lazy layers
+        self.rrd_loss = ReturnDecompositionLoss(self.reward_net)
+        self.rrd_optim = torch.optim.Adam(self.reward_net.parameters(), lr=rc.rrd_lr)
+        self.sac_rb.append_transform(RewardRelabel(self.reward_net))
+
+    def _update_rrd(self, *, diagnose: bool) -> None:
+        """One round of RRD least-squares steps (as many as the agent's updates), before the agent's."""
+        keys = [*self.reward_net.in_keys, ("next", "done")]
+        losses = []
+        with timeit("reward_update"):
+            for _ in range(self.cfg.sac.updates_per_round):
+                sample = self.rrd_rb.sample().select(*keys, *RRD_INFO, strict=False)
+                loss = self.rrd_loss(sample)["loss_rrd"]
+                self.rrd_optim.zero_grad()
+                loss.backward()
+                self.rrd_optim.step()
+                losses.append(loss.detach())
+                self.reward_updates += 1
+        self._metrics["reward/loss_rrd"] = torch.stack(losses).mean().item()
+        if diagnose or self.reward_updates == len(losses):
+            self._check_finite("RRD reward parameters", self.reward_net.parameters())
+            self._metrics.update(self._reward_diagnostics())
+
+    def _update_td3(self) -> None:
+        """agent=td3: a round of TD3 updates on freshly sampled (and relabelled) batches."""
+        values: dict[str, list] = {}
+        for _ in range(self.cfg.sac.updates_per_round):
+            with timeit("sac_sample"):
+                batch = self.sac_rb.sample(batch_size=self.cfg.sac.batch_size)
+            for key, value in self.td3.update(batch).items():
+                values.setdefault(key, []).append(value)
+            self.sac_updates += 1
+        self._check_finite("TD3 parameters", self.td3.parameters())
+        self._metrics.update({f"td3/{k}": torch.stack(v).mean().item() for k, v in values.items()})
+
     def _write_lock(self):
         """The pair sampler's lock (a concurrent reward learner gathers pairs meanwhile), if any."""
         return self.pairs.lock if self.sors else contextlib.nullcontext()
@@ -266,12 +356,16 @@ class Trainer:
     @torch.no_grad()
     def _reward_diagnostics(self) -> dict[str, float]:
         """Kendall tau between learned and true returns of recent episodes, and the reward's scale."""
-        with self.pairs.lock:
-            index, episode_id, _ = self.pairs.latest_episodes(self.cfg.reward.kendall_episodes)
+        episodes = self.pairs if self.sors else self.rrd_sampler
+        with episodes.lock:
+            index, episode_id, _ = episodes.latest_episodes(self.cfg.reward.kendall_episodes)
             steps = self.storage[index]
         n = int(episode_id.max()) + 1
         episode_id = episode_id.to(steps.device or "cpu")  # the bookkeeping is on the CPU
-        learned = self.reward_net.reward(self.reward_net.inputs(steps)).reshape(-1)
+        if self.sors:
+            learned = self.reward_net.reward(self.reward_net.inputs(steps)).reshape(-1)
+        else:
+            learned = self.reward_net(steps.select(*self.reward_net.in_keys))["learned_reward"].reshape(-1)
         true = steps["next", "dense_reward"].reshape(-1)
         tau = kendall_tau(episode_returns(learned, episode_id, n), episode_returns(true, episode_id, n))
         return {
@@ -418,25 +512,42 @@ class Trainer:
             "sac_updates": self.sac_updates,
             "reward_updates": self.reward_updates,
             "episodes": self.episodes,
-            "algo": self.cfg.algo.value,
+            "algo": run_label(self.cfg),
+            "reward_source": self.source.value,
+            "agent": self.cfg.agent.value,
             "env_id": self.cfg.env.id,
             "wandb_id": self.wandb_id,
             "wall": self._wall(),
-            "sac_loss": self.sac_loss.state_dict(),
-            "sac_optim": self.sac_optim.state_dict(),
             "replay_buffer": self.sac_rb.state_dict(),
             "rng": rng_state(),
         }
+        if self.td3 is not None:
+            state["td3"] = self.td3.state_dict()
+        else:
+            state.update(sac_loss=self.sac_loss.state_dict(), sac_optim=self.sac_optim.state_dict())
+        if self.rrd:
+            state["rrd"] = {
+                "reward_net": self.reward_net.state_dict(),
+                "optim": self.rrd_optim.state_dict(),
+                "sampler": self.rrd_sampler.state_dict(),
+            }
         if self.sors:  # a round in flight draws pairs: finish it first, so the sampler's state is final
             state["reward_learner"] = self.reward_learner.state_dict()
             state["pair_sampler"] = self.pairs.state_dict()  # holds its generator's state
         return state
 
     def load_state(self, state: dict) -> None:
-        if (state.get("algo"), state.get("env_id")) != (self.cfg.algo.value, self.cfg.env.id):
+        # checkpoints of earlier versions name only the algo (a shorthand of a source and the SAC agent)
+        source, agent = ALGOS.get(state.get("algo"), (None, None))
+        saved = (
+            state.get("reward_source", getattr(source, "value", None)),
+            state.get("agent", getattr(agent, "value", None)),
+        )
+        if (*saved, state.get("env_id")) != (self.source.value, self.cfg.agent.value, self.cfg.env.id):
             raise CheckpointError(
-                f"checkpoint is for algo={state.get('algo')} env={state.get('env_id')}, "
-                f"not algo={self.cfg.algo.value} env={self.cfg.env.id}."
+                f"checkpoint is for reward={saved[0]} agent={saved[1]} env={state.get('env_id')} "
+                f"(algo={state.get('algo')}), not reward={self.source.value} agent={self.cfg.agent.value} "
+                f"env={self.cfg.env.id}."
             )
         self.env_steps, self.sac_updates = state["env_steps"], state["sac_updates"]
         self.reward_updates, self.episodes, self.wandb_id = (
@@ -445,8 +556,11 @@ class Trainer:
             state["wandb_id"],
         )
         self.wall_before = state.get("wall", 0.0)
-        self.sac_loss.load_state_dict(state["sac_loss"])
-        self.sac_optim.load_state_dict(state["sac_optim"])
+        if self.td3 is not None:
+            self.td3.load_state_dict(state["td3"])
+        else:
+            self.sac_loss.load_state_dict(state["sac_loss"])
+            self.sac_optim.load_state_dict(state["sac_optim"])
         if self.sac_step is not None:
             self.sac_step.bind()  # the optimiser's state tensors were replaced
         # Checkpoints load on the CPU; the stored transitions go back to the storage's device.
@@ -455,10 +569,15 @@ class Trainer:
         self.sac_rb.load_state_dict(rb_state)
         if self.sors:
             self.pairs.load_state_dict(state["pair_sampler"])
-            self.pairs.drop_open_episodes()  # the envs restart: their unfinished episodes never end
             self.reward_learner.load_state_dict(state["reward_learner"])
             if "pair_rng" in state and self.pairs.generator is not None:  # checkpoints of earlier versions
                 self.pairs.generator.set_state(state["pair_rng"])
+        if self.rrd:
+            self.reward_net.load_state_dict(state["rrd"]["reward_net"])
+            self.rrd_optim.load_state_dict(state["rrd"]["optim"])
+            self.rrd_sampler.load_state_dict(state["rrd"]["sampler"])
+        for index in self._episode_indexes():
+            index.drop_open_episodes()  # the envs restart: their unfinished episodes never end
         set_rng_state(state["rng"])
         self.env.set_seed(self.cfg.seed + self.env_steps)
 

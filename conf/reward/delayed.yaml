@@ -1,0 +1,2 @@
+# reward=delayed: what the agent learns from (torchrl_sors.config.RewardSource). Other reward.* keys keep their defaults.
+source: delayed

@@ -1,0 +1,2 @@
+# reward=sors: what the agent learns from (torchrl_sors.config.RewardSource). Other reward.* keys keep their defaults.
+source: sors
