@@ -2,12 +2,12 @@
 
     taskset -c 1 python benchmarks/collection_floor.py [--steps 3000]
 
-Three loops on Hopper-v5 with the SAC actor of the trainer (untrained, 2x256), each for
+Four loops on Hopper-v5 with the SAC actor of the trainer (untrained, 2x256), each for
 ``--steps`` env steps: TorchRL's ``Collector`` over the trainer's env (``make_env``: StepCounter,
-DoubleToFloat, DelayedReward, RewardSum) with the ``TanhNormalSampler`` policy, the same policy and
-env in a bare ``step_and_maybe_reset`` loop, and a loop with no TensorDict at all (gymnasium's
-env, the actor net on a tensor, the delayed reward in Python, rows written into preallocated
-tensors). The last one is a floor for what a lean collection path could cost, not a component.
+DoubleToFloat, DelayedReward, RewardSum) with the ``TanhNormalSampler`` policy; the trainer's
+``LeanCollector`` over the same env; the same policy and env in a bare ``step_and_maybe_reset``
+loop; and a loop with no TensorDict at all (gymnasium's env, the actor net on a tensor, the
+delayed reward in Python, rows written into preallocated tensors), a floor, not a component.
 """
 
 from __future__ import annotations

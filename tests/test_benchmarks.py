@@ -20,9 +20,9 @@ def test_reward_update_benchmark_prints_every_preset_path_and_precision():
     assert {line.split()[1] for line in lines} == {"autograd", "onednn", "chunk_size=8"}
 
 
-def test_collection_floor_benchmark_prints_its_three_loops():
+def test_collection_floor_benchmark_prints_its_four_loops():
     lines = [line for line in run("collection_floor.py", "--steps", "100").splitlines() if "ms/step" in line]
-    assert len(lines) == 3
+    assert len(lines) == 4 and any("LeanCollector" in line for line in lines)
 
 
 def test_throughput_benchmark_reports_steps_and_split():

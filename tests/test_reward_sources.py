@@ -5,7 +5,7 @@ import torch
 
 from tests.test_trainer import tiny_config
 from torchrl_sors.checkpoint import latest_checkpoint
-from torchrl_sors.config import Agent, RewardSource, run_label
+from torchrl_sors.config import Agent, RewardConfig, RewardSource, run_label
 from torchrl_sors.trainer import REWARD_KEY, Trainer
 
 COMBOS = [(source, agent) for source in RewardSource for agent in Agent]
@@ -81,3 +81,19 @@ def test_the_agent_reads_its_source_s_reward_and_nothing_else(tmp_path, source):
     trainer.sac_rb.sample = poisoned([read])
     with pytest.raises(FloatingPointError, match="non-finite SAC loss"):
         trainer._update_sac()
+
+
+def test_listwise_groups_train_through_the_trainer(tmp_path):
+    """reward.group_size=4: groups of 4 episodes and the Plackett-Luce loss, the same schedule."""
+    from torchrl_sors.group_sampler import TrajectoryGroupSampler
+
+    cfg = tiny_config()
+    cfg.reward.group_size = 4
+    trainer = Trainer(cfg, tmp_path)
+    trainer.train()
+    assert isinstance(trainer.pairs, TrajectoryGroupSampler) and trainer.pairs.group_size == 4
+    assert trainer.reward_learner.loss.group_size == 4
+    assert trainer.reward_updates > 0 and trainer.sac_updates > 0
+    assert 0.0 <= trainer._metrics["reward/accuracy"] <= 1.0
+    with pytest.raises(ValueError, match="group_size=1 must be an integer >= 2"):
+        RewardConfig(group_size=1)

@@ -140,7 +140,9 @@ class RewardConfig:
     num_members: int = 4
     update_every: int = 1000  # env steps between reward updates
     steps_per_update: int = 100
-    num_pairs: int = 10  # per member
+    num_pairs: int = 10  # per member (groups of group_size episodes with group_size > 2)
+    # episodes ranked together: 2, the paper's Bradley-Terry pairs; k > 2, Plackett-Luce over groups of k
+    group_size: int = 2
     per_member_pairs: bool | None = None  # None: from the preset (released: yes, paper: shared)
     lr: float = 1e-3
     weight_decay: float = 1e-5
@@ -161,6 +163,8 @@ class RewardConfig:
     def __post_init__(self):
         self.source = None if self.source is None else RewardSource(self.source)
         _positive(self, "rrd_episodes", "rrd_subset_size", "rrd_lr")
+        if isinstance(self.group_size, bool) or not isinstance(self.group_size, int) or self.group_size < 2:
+            raise ValueError(f"config: reward.group_size={self.group_size!r} must be an integer >= 2.")
         if self.precision not in ("fp32", "bf16", "auto"):
             raise ValueError(f"config: reward.precision={self.precision!r}; expected fp32, bf16 or auto.")
         self.arch = None if self.arch is None else Preset(self.arch)

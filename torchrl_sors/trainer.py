@@ -41,6 +41,7 @@ from torchrl_sors.compiled_sac import METRICS, CompiledSACUpdate
 from torchrl_sors.config import ALGOS, Agent, RewardSource, TrainConfig, default_threads, run_label
 from torchrl_sors.diagnostics import kendall_tau
 from torchrl_sors.envs import make_env
+from torchrl_sors.group_sampler import TrajectoryGroupSampler
 from torchrl_sors.heap import keep_freed_memory
 from torchrl_sors.ircr import EpisodeStepSampler, GuidanceReward
 from torchrl_sors.lean_collector import LeanCollector
@@ -140,12 +141,16 @@ class Trainer:
             # A concurrent learner draws pairs on its own thread from its own generator (set on the
             # sampler only: `pair_rb.set_rng` would also give it to the shared storage, whose
             # generator drives the SAC buffer's RandomSampler in the main thread).
-            self.pairs = TrajectoryPairSampler(
-                num_pairs=rc.num_pairs,
-                num_members=rc.num_members if rc.per_member_pairs else None,
-                discount=rc.discount,
-                generator=torch.Generator().manual_seed(cfg.seed + 7919) if rc.concurrent else None,
-            )
+            # group_size > 2: groups of k episodes for the listwise (Plackett-Luce) loss
+            common = {
+                "num_members": rc.num_members if rc.per_member_pairs else None,
+                "discount": rc.discount,
+                "generator": torch.Generator().manual_seed(cfg.seed + 7919) if rc.concurrent else None,
+            }
+            if rc.group_size == 2:
+                self.pairs = TrajectoryPairSampler(num_pairs=rc.num_pairs, **common)
+            else:
+                self.pairs = TrajectoryGroupSampler(num_groups=rc.num_pairs, group_size=rc.group_size, **common)
             self.pair_rb = TensorDictReplayBuffer(storage=self.storage, sampler=self.pairs, batch_size=rc.num_pairs)
             self.reward_net = RewardEnsemble.from_env(self.env, preset=rc.arch.value, num_members=rc.num_members).to(
                 device
@@ -156,6 +161,7 @@ class Trainer:
                 precision=rc.precision,
                 kernel=rc.kernel,
                 chunk_size=rc.chunk_size,
+                group_size=rc.group_size,
             )
             decay = [p for n, p in self.reward_net.named_parameters() if not n.endswith("bias")]
             no_decay = [p for n, p in self.reward_net.named_parameters() if n.endswith("bias")]
@@ -166,7 +172,8 @@ class Trainer:
             # Pairs are drawn and gathered under the sampler's lock, which the writes below take too:
             # safe with the background learner. Only the keys the loss reads are gathered (a pair
             # sample is up to 80,000 steps: all stored keys took ~16 ms on HalfCheetah).
-            sample_pairs = functools.partial(self.pairs.sample_pairs, self.storage, keys=self.reward_net.in_keys)
+            draw = self.pairs.sample_pairs if rc.group_size == 2 else self.pairs.sample_groups
+            sample_pairs = functools.partial(draw, self.storage, keys=self.reward_net.in_keys)
             self.reward_learner = RewardLearner(
                 pref_loss,
                 reward_optim,
