@@ -3,9 +3,10 @@
 from torchrl_sors.chunked_reward import chunked_member_rewards
 from torchrl_sors.delayed_reward import DelayedReward
 from torchrl_sors.episode_index import CompleteEpisodes, EpisodeIndex
+from torchrl_sors.group_sampler import TrajectoryGroupSampler
 from torchrl_sors.ircr import EpisodeStepSampler, GuidanceReward
 from torchrl_sors.pair_sampler import TrajectoryPairSampler
-from torchrl_sors.preference_loss import PreferenceLoss, bradley_terry_loss, episode_returns
+from torchrl_sors.preference_loss import PreferenceLoss, bradley_terry_loss, episode_returns, plackett_luce_loss
 from torchrl_sors.reward_ensemble import REWARD_PRESETS, RewardEnsemble
 from torchrl_sors.reward_learner import RewardLearner
 from torchrl_sors.reward_relabel import RewardRelabel
@@ -30,4 +31,6 @@ __all__ = [
     "GuidanceReward",
     "EpisodeSubsetSampler",
     "ReturnDecompositionLoss",
+    "TrajectoryGroupSampler",
+    "plackett_luce_loss",
 ]

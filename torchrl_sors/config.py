@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from enum import Enum
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING
+from omegaconf import MISSING, DictConfig, OmegaConf
 
 from torchrl_sors.onednn_reward import native_bf16_matmul, onednn_available
 from torchrl_sors.preference_loss import KERNELS
@@ -270,9 +270,18 @@ def _resolve_algo(cfg: TrainConfig) -> None:
     cfg.algo = Algo(names[(cfg.reward.source, cfg.agent)]) if (cfg.reward.source, cfg.agent) in names else None
 
 
+def _select(cfg, dotted: str):
+    """``cfg.a.b`` of a config object or DictConfig, ``None`` where a level is missing (older run configs)."""
+    if isinstance(cfg, DictConfig):
+        return OmegaConf.select(cfg, dotted, default=None)
+    for name in dotted.split("."):
+        cfg = getattr(cfg, name, None)
+    return cfg
+
+
 def run_label(cfg) -> str:
     """``sors``, ``sac``, ``sac_dense`` (the shorthand where one names the pair) or ``SOURCE_AGENT``."""
-    algo, source, agent = cfg.algo, cfg.reward.source, cfg.agent
+    algo, source, agent = (_select(cfg, key) for key in ("algo", "reward.source", "agent"))
     if algo is None and source is None and agent is None:
         return "sors"
     if algo is not None and (source is None or agent is None):
