@@ -5,7 +5,7 @@ PIP := $(PY) -m pip
 ENV ?= hopper
 ARGS ?=
 
-.PHONY: setup train test lint format example reproduce-hopper
+.PHONY: setup train test lint format example reproduce-hopper reproduce-hopper-toolkit
 
 HOPPER_100K := benchmarks/results/hopper_100k
 
@@ -42,5 +42,17 @@ reproduce-hopper: setup
 		reward.precision=fp32 reward.concurrent=false sac.impl=fused \
 		logger.wandb=disabled logger.progress=false hydra.sweep.dir=$(HOPPER_100K)/runs \
 		'hydra.sweep.subdir=$${sors_run_name:_}'  # the committed runs' names (only env, algo, seed vary)
+	$(PY) -m torchrl_sors.plot $(HOPPER_100K)/runs --ema 0.6 --steps 25000,50000,75000,100000 \
+		--out $(HOPPER_100K)/figure.png --table $(HOPPER_100K)/table.md
+
+# Issue 12's lines beside those: RRD and IRCR with SAC, SORS with TD3, 3 seeds each at 100k, then the
+# figure and table of every line in runs/ (about 60 min on a 2-core machine).
+reproduce-hopper-toolkit: setup
+	$(PY) -m torchrl_sors.train -m seed=0,1,2 reward=rrd,ircr agent=sac +env=hopper total_steps=100000 \
+		checkpoint_interval=10000 logger.wandb=disabled logger.progress=false hydra.sweep.dir=$(HOPPER_100K)/runs \
+		'hydra.sweep.subdir=$${sors_run_name:_}'
+	$(PY) -m torchrl_sors.train -m seed=0,1,2 reward=sors agent=td3 +env=hopper total_steps=100000 \
+		checkpoint_interval=10000 logger.wandb=disabled logger.progress=false hydra.sweep.dir=$(HOPPER_100K)/runs \
+		'hydra.sweep.subdir=$${sors_run_name:_}'
 	$(PY) -m torchrl_sors.plot $(HOPPER_100K)/runs --ema 0.6 --steps 25000,50000,75000,100000 \
 		--out $(HOPPER_100K)/figure.png --table $(HOPPER_100K)/table.md
