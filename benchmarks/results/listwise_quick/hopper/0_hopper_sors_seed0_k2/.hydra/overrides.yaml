@@ -1,0 +1,7 @@
+- seed=0
+- reward.group_size=2
+- +env=hopper
+- +experiment=quick
+- logger.wandb=disabled
+- logger.progress=False
+- num_threads=1

@@ -1,0 +1,7 @@
+- seed=1
+- reward.group_size=4
+- +env=hopper
+- +experiment=quick
+- logger.wandb=disabled
+- logger.progress=False
+- num_threads=1
