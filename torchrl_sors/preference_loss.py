@@ -90,8 +90,8 @@ def module_step_rewards(
     if tuple(reward.shape) not in (steps, (*steps, 1)):
         raise ValueError(
             f"{owner}: the reward model's {out_key!r} has shape {tuple(reward.shape)}; expected one reward "
-            f"per step, {steps} or {(*steps, 1)}: reduce an ensemble's members to one reward, and put the "
-            "reward first in out_keys (a TensorDictSequential: selected_out_keys=[reward key])."
+            f"per step: expected {list(steps)} or {[*steps, 1]}. Reduce an ensemble's members to one reward, "
+            "and put the reward first in out_keys (a TensorDictSequential: selected_out_keys=[reward key])."
         )
     if not reward.is_floating_point():
         raise TypeError(f"{owner}: the reward model's {out_key!r} must be a floating tensor, got {reward.dtype}.")

@@ -23,6 +23,7 @@ from torchrl.objectives import LossModule
 from torchrl.objectives.utils import _reduce
 
 from torchrl_sors.episode_index import EpisodeIndex
+from torchrl_sors.preference_loss import check_reward_module, module_step_rewards
 
 __all__ = ["EpisodeSubsetSampler", "ReturnDecompositionLoss"]
 
@@ -209,12 +210,7 @@ class ReturnDecompositionLoss(LossModule):
         check_finite: bool = True,
     ):
         super().__init__()
-        if not (getattr(reward_network, "in_keys", None) and getattr(reward_network, "out_keys", None)):
-            raise TypeError(
-                f"ReturnDecompositionLoss: reward_network={type(reward_network).__name__} must be a tensordict "
-                "module with in_keys and out_keys, e.g. TensorDictModule(mlp, in_keys=['observation', 'action'], "
-                "out_keys=['learned_reward'])."
-            )
+        check_reward_module(reward_network, "ReturnDecompositionLoss")
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"ReturnDecompositionLoss: reduction={reduction!r}; expected 'mean', 'sum' or 'none'.")
         self.reward_network = reward_network
@@ -249,14 +245,7 @@ class ReturnDecompositionLoss(LossModule):
                 f"ReturnDecompositionLoss: {keys.episode_id!r} must be an integer tensor, got {episode_id.dtype}."
             )
         n = episode_id.numel()
-        out_key = self.reward_network.out_keys[0]
-        rewards = self.reward_network(tensordict.select(*self.reward_network.in_keys)).get(out_key)
-        if rewards.numel() != n:
-            raise ValueError(
-                f"ReturnDecompositionLoss: the reward module wrote {out_key!r} of shape {tuple(rewards.shape)} for "
-                f"{n} steps; expected [{n}] or [{n}, 1]."
-            )
-        rewards = rewards.reshape(n)
+        rewards = module_step_rewards(self.reward_network, tensordict, (n,), "ReturnDecompositionLoss")
         num_episodes = int(episode_id.max()) + 1
         count = torch.bincount(episode_id, minlength=num_episodes)
         present = count > 0  # ids with no step (none from EpisodeSubsetSampler) are left out

@@ -47,7 +47,7 @@ from torchrl_sors.ircr import EpisodeStepSampler, GuidanceReward
 from torchrl_sors.lean_collector import LeanCollector
 from torchrl_sors.lean_collector import unsupported as lean_unsupported
 from torchrl_sors.pair_sampler import TrajectoryPairSampler
-from torchrl_sors.preference_loss import PreferenceLoss, episode_returns
+from torchrl_sors.preference_loss import PreferenceLoss, episode_returns, module_step_rewards
 from torchrl_sors.reward_ensemble import RewardEnsemble
 from torchrl_sors.reward_learner import RewardLearner
 from torchrl_sors.reward_relabel import RewardRelabel
@@ -372,7 +372,7 @@ class Trainer:
         if self.sors:
             learned = self.reward_net.reward(self.reward_net.inputs(steps)).reshape(-1)
         else:
-            learned = self.reward_net(steps.select(*self.reward_net.in_keys))["learned_reward"].reshape(-1)
+            learned = module_step_rewards(self.reward_net, steps, (steps.numel(),), "RRD diagnostics")
         true = steps["next", "dense_reward"].reshape(-1)
         tau = kendall_tau(episode_returns(learned, episode_id, n), episode_returns(true, episode_id, n))
         return {
