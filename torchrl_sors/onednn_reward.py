@@ -38,9 +38,11 @@ Precision = Literal["fp32", "bf16"]
 _DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 
 #: Every member's rows are padded to a multiple of this. oneDNN builds a kernel for each new
-#: matrix shape (about 1.5-3.5 ms each on this CPU, more than the product itself at Hopper's
-#: episode lengths); with buckets the shapes repeat from step to step and hit its cache.
-ROW_BUCKET = 512
+#: matrix shape, and row counts that are not a multiple of 16 run slowly; with buckets the shapes
+#: repeat from step to step and hit its cache. 64 against the earlier 512, on 1 thread, fp32,
+#: Hopper-sized steps of 4 x 500-900 rows: 5.1-5.5 against 6.6-8.5 ms per forward + backward (the
+#: padding was 30-45% of the rows); exact row counts (no bucket): 10.4-11.9 ms.
+ROW_BUCKET = 64
 
 #: In fp32 the backward walks each member's rows in blocks of this many (a multiple of
 #: ROW_BUCKET), so that its elementwise passes stay in the L2 cache: 143 against 165-173 ms per

@@ -168,6 +168,7 @@ class Trainer:
             reward_optim = torch.optim.AdamW(
                 [{"params": decay, "weight_decay": rc.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
                 lr=rc.lr,
+                fused=True,  # one kernel for all parameters: 0.10 against 0.31 ms per step (1 thread)
             )
             # Pairs are drawn and gathered under the sampler's lock, which the writes below take too:
             # safe with the background learner. Only the keys the loss reads are gathered (a pair
