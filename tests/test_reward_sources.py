@@ -27,7 +27,7 @@ def test_every_reward_source_and_agent_trains_checkpoints_and_resumes(tmp_path, 
     learned = source in (RewardSource.sors, RewardSource.rrd)
     assert (trainer.reward_updates > 0) == learned
     assert latest_checkpoint(tmp_path / "checkpoints") is not None
-    batch = trainer.sac_rb.sample(batch_size=8)
+    batch = trainer._agent_batch(8)  # what the agent is given
     assert ("next", REWARD_KEY[source]) in batch.keys(True)  # what the agent reads is in its batches
     assert torch.isfinite(batch["next", REWARD_KEY[source]]).all()
     if source == RewardSource.ircr:  # normalised returns of complete episodes

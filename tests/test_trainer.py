@@ -209,11 +209,11 @@ def test_sac_updates_read_the_reward_of_their_algo(tmp_path, algo, read, impl):
     trainer = Trainer(cfg, tmp_path)
     trainer.train()
     assert isinstance(trainer.update_loss, FusedSACLoss) and (trainer.sac_step is not None) == (impl == "compiled")
-    clean_sample = trainer.sac_rb.sample
+    clean_batch = trainer._agent_batch  # the buffer's sample, relabelled (by the cache under sors)
 
     def poisoned(keys):
-        def sample(**kwargs):
-            batch = clean_sample(**kwargs)
+        def sample(batch_size):
+            batch = clean_batch(batch_size)
             for key in keys:
                 batch["next", key] = torch.full_like(batch["next", "reward"], float("nan"))
             return batch
@@ -221,11 +221,11 @@ def test_sac_updates_read_the_reward_of_their_algo(tmp_path, algo, read, impl):
         return sample
 
     others = {"learned_reward", "reward", "dense_reward"} - {read}
-    trainer.sac_rb.sample = poisoned(others)
+    trainer._agent_batch = poisoned(others)
     before = trainer.sac_updates
     trainer._update_sac()  # finite: the poisoned keys are not read
     assert trainer.sac_updates == before + cfg.sac.updates_per_round
-    trainer.sac_rb.sample = poisoned([read])
+    trainer._agent_batch = poisoned([read])
     with pytest.raises(FloatingPointError, match="non-finite SAC loss"):
         trainer._update_sac()
 

@@ -7,6 +7,7 @@ from torchrl_sors.group_sampler import TrajectoryGroupSampler
 from torchrl_sors.ircr import EpisodeStepSampler, GuidanceReward
 from torchrl_sors.pair_sampler import TrajectoryPairSampler
 from torchrl_sors.preference_loss import PreferenceLoss, bradley_terry_loss, episode_returns, plackett_luce_loss
+from torchrl_sors.relabel_cache import RelabelCache
 from torchrl_sors.reward_ensemble import REWARD_PRESETS, RewardEnsemble
 from torchrl_sors.reward_learner import RewardLearner
 from torchrl_sors.reward_relabel import RewardRelabel
@@ -21,6 +22,7 @@ __all__ = [
     "REWARD_PRESETS",
     "PreferenceLoss",
     "RewardRelabel",
+    "RelabelCache",
     "RewardLearner",
     "chunked_member_rewards",
     "episode_returns",

@@ -153,6 +153,9 @@ class RewardConfig:
     kernel: str = "auto"  # auto | onednn | chunked | autograd (how the reward SGD step runs; see PreferenceLoss)
     chunk_size: int = 1024  # rows per member per chunk of kernel=chunked
     concurrent: bool = False  # reward rounds on a background thread, SAC one round staler (2-core CPUs)
+    # each stored step's learned reward computed once per reward round (r_theta changes only there), not
+    # on every SAC batch; the same rewards to float rounding (RelabelCache). false: RewardRelabel per batch
+    relabel_cache: bool = True
     # reward=rrd: episodes per least-squares batch, steps drawn from each (|I|), net size; one round
     # of sac.updates_per_round steps of rrd_lr before each agent round
     rrd_episodes: int = 4

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import torch
 from omegaconf import OmegaConf
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torchrl._utils import timeit
 from torchrl.collectors import AsyncCollector, Collector
@@ -48,6 +49,7 @@ from torchrl_sors.lean_collector import LeanCollector
 from torchrl_sors.lean_collector import unsupported as lean_unsupported
 from torchrl_sors.pair_sampler import TrajectoryPairSampler
 from torchrl_sors.preference_loss import PreferenceLoss, episode_returns, module_step_rewards
+from torchrl_sors.relabel_cache import RelabelCache
 from torchrl_sors.reward_ensemble import RewardEnsemble
 from torchrl_sors.reward_learner import RewardLearner
 from torchrl_sors.reward_relabel import RewardRelabel
@@ -113,6 +115,7 @@ class Trainer:
         self.eval_env = make_env(cfg.env, seed=cfg.seed + 1_000_003, num_envs=1, device=device)
         reward_key = REWARD_KEY[self.source]
         self.td3, self.sac_loss, self.sac_step = None, None, None  # sac.impl=compiled: one program per update
+        self.relabel_cache: RelabelCache | None = None  # reward.relabel_cache (algo=sors)
         if cfg.agent == Agent.td3:
             self.td3 = TD3Agent(self.env, cfg.td3, cfg.sac, reward_key=reward_key, device=device)
             self.actor, self.collect_policy = self.td3.actor, self.td3.collect_policy
@@ -184,7 +187,11 @@ class Trainer:
                 flush_denormal=cfg.flush_denormal,
             )
             self.reward_net = self.reward_learner.reward_net  # relabels; a copy of the trained net if concurrent
-            self.sac_rb.append_transform(RewardRelabel(self.reward_net))  # fresh r_theta on every batch
+            relabel = RewardRelabel(self.reward_net)  # fresh r_theta on every batch
+            if rc.relabel_cache:  # ... computed once per stored row and reward round
+                self.relabel_cache = RelabelCache(relabel, cfg.buffer_size)
+            else:
+                self.sac_rb.append_transform(relabel)
         self.env_steps = self.sac_updates = self.reward_updates = self.episodes = 0  # sac_updates: the agent's
         self.wall_before = 0.0  # training seconds of earlier sessions of a resumed run
         self._wall_start = time.perf_counter()
@@ -213,7 +220,9 @@ class Trainer:
             for batch in collector:
                 before, self.env_steps = self.env_steps, self.env_steps + batch.numel()
                 with timeit("replay_extend"), self._write_lock():
-                    self.sac_rb.extend(batch.reshape(-1).exclude(*NOT_STORED))
+                    written = self.sac_rb.extend(batch.reshape(-1).exclude(*NOT_STORED))
+                    if self.relabel_cache is not None:
+                        self.relabel_cache.invalidate(written)  # rows replaced once the storage is full
                     pairs_ready = self.sors and self.pairs.ready
                 self._record_episodes(batch)
                 learning = self.env_steps >= cfg.warmup_steps
@@ -333,7 +342,7 @@ class Trainer:
         values: dict[str, list] = {}
         for _ in range(self.cfg.sac.updates_per_round):
             with timeit("sac_sample"):
-                batch = self.sac_rb.sample(batch_size=self.cfg.sac.batch_size)
+                batch = self._agent_batch(self.cfg.sac.batch_size)
             for key, value in self.td3.update(batch).items():
                 values.setdefault(key, []).append(value)
             self.sac_updates += 1
@@ -357,6 +366,8 @@ class Trainer:
                 self._reward_round_done(learner.collect())
 
     def _reward_round_done(self, done: dict[str, float]) -> None:
+        if self.relabel_cache is not None:
+            self.relabel_cache.invalidate()  # the relabelling net has new weights
         self.reward_updates += done["steps"]
         self._metrics.update({f"reward/{k}": done[k] for k in ("loss", "accuracy", "return_gap")})
         self._metrics.update(self._reward_diagnostics())
@@ -389,7 +400,7 @@ class Trainer:
         totals = torch.zeros(len(names))
         for _ in range(self.cfg.sac.updates_per_round):
             with timeit("sac_sample"):
-                batch = self.sac_rb.sample(batch_size=self.cfg.sac.batch_size)
+                batch = self._agent_batch(self.cfg.sac.batch_size)
             # with compile=true, this session's first update compiles forward and backward: timed apart
             first_compiled = self.cfg.compile and self.sac_updates == self._first_sac_update
             with timeit("compile") if first_compiled else contextlib.nullcontext():
@@ -412,8 +423,15 @@ class Trainer:
         ``rounds``; relabelled at once under ``algo=sors`` (the reward does not change in a round).
         Returns ``(obs, action, next_obs, reward, not_terminated)``, each ``[rounds, batch, ...]``."""
         size = self.cfg.sac.batch_size
-        data = self.sac_rb.sample(batch_size=rounds * size).reshape(rounds, size)
+        data = self._agent_batch(rounds * size).reshape(rounds, size)
         return self.update_loss.batch_tensors(data)
+
+    def _agent_batch(self, batch_size: int) -> TensorDictBase:
+        """Uniformly drawn transitions with the agent's reward (the buffer's transforms, or the cache)."""
+        if self.relabel_cache is None:
+            return self.sac_rb.sample(batch_size=batch_size)
+        data, info = self.sac_rb.sample(batch_size=batch_size, return_info=True)
+        return self.relabel_cache(data, info["index"])
 
     def _update_sac_compiled(self) -> None:
         """``sac.impl=compiled``: a round of whole compiled updates, checked for finite losses once."""
@@ -476,6 +494,8 @@ class Trainer:
                 "counters/episodes": self.episodes,
             }
         )
+        if self.relabel_cache is not None:  # this session's rows computed by the cache (against sac_updates x batch)
+            metrics["counters/relabelled_rows"] = self.relabel_cache.computed_rows
         metrics.update({f"time/{k}": v for k, v in timeit.todict(percall=False).items()})
         metrics["time/wall"] = self._wall()
         self._log(metrics)
@@ -542,6 +562,8 @@ class Trainer:
         if self.sors:  # a round in flight draws pairs: finish it first, so the sampler's state is final
             state["reward_learner"] = self.reward_learner.state_dict()
             state["pair_sampler"] = self.pairs.state_dict()  # holds its generator's state
+        if self.relabel_cache is not None:
+            state["relabel_cache"] = self.relabel_cache.state_dict()
         return state
 
     def load_state(self, state: dict) -> None:
@@ -580,6 +602,8 @@ class Trainer:
             self.reward_learner.load_state_dict(state["reward_learner"])
             if "pair_rng" in state and self.pairs.generator is not None:  # checkpoints of earlier versions
                 self.pairs.generator.set_state(state["pair_rng"])
+        if self.relabel_cache is not None and "relabel_cache" in state:  # else every row is recomputed
+            self.relabel_cache.load_state_dict(state["relabel_cache"])
         if self.rrd:
             self.reward_net.load_state_dict(state["rrd"]["reward_net"])
             self.rrd_optim.load_state_dict(state["rrd"]["optim"])
