@@ -5,7 +5,7 @@ PIP := $(PY) -m pip
 ENV ?= hopper
 ARGS ?=
 
-.PHONY: setup train test lint format example reproduce-hopper reproduce-hopper-toolkit
+.PHONY: setup train test lint format example reproduce-hopper reproduce-hopper-toolkit reproduce-walker2d reproduce-halfcheetah
 
 HOPPER_100K := benchmarks/results/hopper_100k
 
@@ -56,3 +56,14 @@ reproduce-hopper-toolkit: setup
 		'hydra.sweep.subdir=$${sors_run_name:_}'
 	$(PY) -m torchrl_sors.plot $(HOPPER_100K)/runs --ema 0.6 --steps 25000,50000,75000,100000 \
 		--out $(HOPPER_100K)/figure.png --table $(HOPPER_100K)/table.md
+
+# Issue 13: delayed Walker2d-v5 and HalfCheetah-v5 at 200k env steps, 3 algos x 3 seeds each, then the
+# figure, the table and the comparison with the paper (benchmarks/results/ENV_200k/). Every run
+# checkpoints each 10k steps: rerunning the target resumes unfinished runs where they stopped.
+# About 4.5 h (walker2d) and 5 h (halfcheetah) on a 2-core machine, two runs at a time.
+reproduce-walker2d reproduce-halfcheetah: reproduce-%: setup
+	$(PY) -m torchrl_sors.train -m seed=0,1,2 algo=sors,sac,sac_dense +env=$* total_steps=200000 num_threads=1 \
+		checkpoint_interval=10000 logger.wandb=disabled logger.progress=false hydra.sweep.dir=benchmarks/results/$*_200k/runs \
+		'hydra.sweep.subdir=$${sors_run_name:_}'
+	$(PY) -m torchrl_sors.plot benchmarks/results/$*_200k/runs --ema 0.6 --steps 50000,100000,150000,200000 --paper \
+		--out benchmarks/results/$*_200k/figure.png --table benchmarks/results/$*_200k/table.md

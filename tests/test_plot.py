@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from torchrl_sors.plot import aggregate, load_runs, main, table
+from torchrl_sors.plot import aggregate, comparison, load_runs, main, table
 
 # (env, algo, seed) -> raw CSV rows. hopper/sors/0 repeats step 2000 (the last value, 20, counts);
 # hopper/sors/2 stops early; walker/sors seeds evaluated at partly different steps.
@@ -107,6 +107,25 @@ def test_table_default_last_shared_step(runs):
     assert lines[0] == "| env | algo | last shared step |"
     assert "| hopper | SORS | 32.0 ± 1.6 (n=3) @ 3000 |" in lines
     assert "| walker | SORS | 210.0 ± 10.0 (n=2) @ 3000 |" in lines
+
+
+def test_comparison_puts_the_paper_beside_ours_with_the_sors_over_sac_ratio(runs):
+    lines = comparison(runs, [2000, 100000]).splitlines()
+    assert lines[0] == "| env | line | 2000 | 100000 | paper 100k |"
+    assert "| hopper | SORS | 22.0 ± 1.6 (n=3) | 38.7 ± 3.4 (n=3) | 950 |" in lines
+    assert "| hopper | SAC (delayed reward) | 3.0 ± 1.0 (n=2) | 5.0 ± 1.0 (n=2) | 480 |" in lines
+    assert "| hopper | SORS / SAC (delayed) | 7.33x | 7.73x | 1.98x |" in lines
+    # walker: not a paper env (n/a), and no SAC-delayed line, so no ratio
+    assert "| walker | SAC (dense reward) | 70.0 ± 10.0 (n=2) | 70.0 ± 10.0 (n=2) | n/a |" in lines
+    assert not any(line.startswith("| walker | SORS / SAC") for line in lines)
+
+
+def test_main_paper_needs_steps(multirun, tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main([str(multirun), "--out", str(tmp_path / "f.png"), "--paper"])
+    assert "--paper needs --steps" in capsys.readouterr().err
+    main([str(multirun), "--out", str(tmp_path / "f.png"), "--paper", "--steps", "2000,100000"])
+    assert "| hopper | SORS / SAC (delayed) | 7.33x | 7.73x | 1.98x |" in (tmp_path / "f.md").read_text()
 
 
 def test_main_writes_png_and_table(multirun, runs, tmp_path, capsys):

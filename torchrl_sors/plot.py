@@ -3,7 +3,7 @@
 Usage::
 
     python -m torchrl_sors.plot RUN_DIR_OR_PARENT... [--out sors_figure.png] [--table sors_figure.md]
-                                [--ema 0.9] [--steps 25000,50000,75000,100000]
+                                [--ema 0.9] [--steps 25000,50000,75000,100000] [--paper]
 
 Every directory below the given paths that holds ``config.yaml`` (with ``env.name``, ``algo`` and ``seed``) and
 ``logs/scalars/eval/true_return.csv`` (``step,value`` lines, no header) is one run. A duplicated step keeps its
@@ -12,7 +12,8 @@ last value. The figure has one panel per env and one line per algo: the mean ove
 group (the intersection of their steps), so a group stops at its shortest seed. ``--ema ALPHA`` smooths each
 seed's curve first (``s_0 = x_0``, ``s_t = ALPHA * s_{t-1} + (1 - ALPHA) * x_t``). The markdown table (also
 printed) gives the unsmoothed mean +- std (n seeds) at each ``--steps`` value, using each seed's last evaluation
-at or before that step ("n/a" if some seed has none); by default, at each group's last shared step.
+at or before that step ("n/a" if some seed has none); by default, at each group's last shared step. ``--paper``
+adds a second table: SORS and SAC (delayed, dense) beside the paper's values, with the ratio SORS / SAC-delayed.
 """
 
 from __future__ import annotations
@@ -28,8 +29,9 @@ import numpy as np
 from omegaconf import OmegaConf
 
 from torchrl_sors.config import run_label
+from torchrl_sors.paper_results import PAPER
 
-__all__ = ["Run", "load_runs", "aggregate", "table", "plot", "main"]
+__all__ = ["Run", "load_runs", "aggregate", "table", "comparison", "plot", "main"]
 
 CSV = Path("logs", "scalars", "eval", "true_return.csv")
 LABELS = {
@@ -148,6 +150,50 @@ def table(runs, steps=None) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _values_at(group, step) -> np.ndarray | None:
+    """Each seed's last evaluation at or before ``step`` (None if some seed has none)."""
+    idx = [np.searchsorted(r.steps, step, side="right") - 1 for r in group]
+    return None if min(idx) < 0 else np.array([r.returns[i] for r, i in zip(group, idx)])
+
+
+def comparison(runs, steps) -> str:
+    """Markdown table of the paper's three lines (SORS, SAC on the delayed and on the dense reward)
+    beside the paper's values (:data:`~torchrl_sors.paper_results.PAPER`), per env, with the ratio
+    SORS / SAC-delayed of the means, ours at each of ``steps`` and the paper's at its steps up to
+    the last of ``steps``. Cells as in :func:`table`; a ratio is "n/a" where a mean is missing or
+    not positive."""
+    groups = _groups(runs)
+    envs = sorted({env for env, algo in groups if algo in ("sors", "sac", "sac_dense")})
+    paper_steps = sorted({s for (env, _), v in PAPER.items() if env in envs for s in v if s <= max(steps)})
+    header = [str(s) for s in steps] + [f"paper {s // 1000}k" for s in paper_steps]
+    lines = ["| env | line | " + " | ".join(header) + " |", "|---|---|" + "---|" * len(header)]
+
+    def ratio(a, b):
+        return f"{a / b:.2f}x" if a is not None and b is not None and a > 0 and b > 0 else "n/a"
+
+    for env in envs:
+        means = {}
+        for algo in ("sors", "sac", "sac_dense"):
+            group = groups.get((env, algo))
+            if group is None:
+                continue
+            cells = []
+            for step in steps:
+                vals = _values_at(group, step)
+                means[algo, step] = None if vals is None else vals.mean()
+                cells.append("n/a" if vals is None else f"{vals.mean():.1f} ± {vals.std():.1f} (n={len(vals)})")
+            paper = PAPER.get((env, algo), {})
+            cells += [f"{paper[s]:g}" if s in paper else "n/a" for s in paper_steps]
+            lines.append(f"| {env} | {LABELS[algo]} | " + " | ".join(cells) + " |")
+        if ("sors", steps[0]) in means and ("sac", steps[0]) in means:
+            cells = [ratio(means["sors", s], means["sac", s]) for s in steps]
+            cells += [
+                ratio(PAPER.get((env, "sors"), {}).get(s), PAPER.get((env, "sac"), {}).get(s)) for s in paper_steps
+            ]
+            lines.append(f"| {env} | SORS / SAC (delayed) | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def plot(runs, out, *, ema: float = 0.0) -> Path:
     """Draws one panel per env (mean +- std over seeds per algo) and saves it to ``out`` with the Agg backend."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -206,7 +252,12 @@ def main(argv=None) -> None:
     parser.add_argument("--table", type=Path, help="markdown table to write (default: --out with .md)")
     parser.add_argument("--ema", type=_ema_arg, default=0.0, help="EMA smoothing factor in [0, 1) (default 0)")
     parser.add_argument("--steps", type=_steps_arg, help="comma-separated table steps (default: last shared step)")
+    parser.add_argument(
+        "--paper", action="store_true", help="also the comparison with the paper's values (needs --steps)"
+    )
     args = parser.parse_args(argv)
+    if args.paper and not args.steps:
+        parser.error("--paper needs --steps (the steps of our columns)")
     missing = [p for p in args.paths if not Path(p).exists()]
     if missing:
         parser.error(f"no such path: {', '.join(missing)}")
@@ -217,6 +268,8 @@ def main(argv=None) -> None:
     if not runs:
         parser.error(f"no run directories (config.yaml + {CSV}) with evaluations under: {', '.join(args.paths)}")
     text = table(runs, args.steps)
+    if args.paper:
+        text += "\n" + comparison(runs, args.steps)
     table_path = args.table or args.out.with_suffix(".md")
     table_path.parent.mkdir(parents=True, exist_ok=True)
     table_path.write_text(text)
