@@ -60,7 +60,8 @@ reproduce-hopper-toolkit: setup
 # Issue 13: delayed Walker2d-v5 and HalfCheetah-v5 at 200k env steps, 3 algos x 3 seeds each, then the
 # figure, the table and the comparison with the paper (benchmarks/results/ENV_200k/). Every run
 # checkpoints each 10k steps: rerunning the target resumes unfinished runs where they stopped.
-# About 4.5 h (walker2d) and 5 h (halfcheetah) on a 2-core machine, two runs at a time.
+# Walker2d took 1.6 h on the 2-core machine, two runs at a time (SORS 21-50 min a run, SAC 11-12);
+# HalfCheetah's SORS runs take about 1 h each (1000-step episodes: 80,000 rows per reward step).
 reproduce-walker2d reproduce-halfcheetah: reproduce-%: setup
 	$(PY) -m torchrl_sors.train -m seed=0,1,2 algo=sors,sac,sac_dense +env=$* total_steps=200000 num_threads=1 \
 		checkpoint_interval=10000 logger.wandb=disabled logger.progress=false hydra.sweep.dir=benchmarks/results/$*_200k/runs \
