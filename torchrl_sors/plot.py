@@ -140,11 +140,10 @@ def table(runs, steps=None) -> str:
         cells = []
         shared = agg[env, algo][0]
         for step in steps or [shared[-1] if len(shared) else None]:  # None: the seeds share no step
-            idx = [-1] if step is None else [np.searchsorted(r.steps, step, side="right") - 1 for r in group]
-            if min(idx) < 0:
+            vals = None if step is None else _values_at(group, step)
+            if vals is None:
                 cells.append("n/a")
                 continue
-            vals = np.array([r.returns[i] for r, i in zip(group, idx)])
             cells.append(f"{vals.mean():.1f} ± {vals.std():.1f} (n={len(vals)})" + ("" if steps else f" @ {step}"))
         lines.append(f"| {env} | {LABELS.get(algo, algo)} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

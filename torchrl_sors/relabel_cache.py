@@ -29,8 +29,8 @@ class RelabelCache:
     returned, and :meth:`invalidate` with no argument whenever the relabelling network's weights
     change (the trainer does both: after each ``extend`` and each collected reward round). Early
     in training, with a few thousand stored steps and 100,000 draws per reward round, this removes
-    nearly all the relabelling; with a store larger than the draws per round about a third to a
-    half of it.
+    nearly all the relabelling; with a store of 100k-200k steps, 37-21 % of it (the distinct rows
+    of a round's draws, ``N (1 - exp(-100000 / N))``).
 
     Args:
         relabel (RewardRelabel): computes the reward of the rows that need it.
