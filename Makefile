@@ -66,5 +66,5 @@ reproduce-walker2d reproduce-halfcheetah: reproduce-%: setup
 	$(PY) -m torchrl_sors.train -m seed=0,1,2 algo=sors,sac,sac_dense +env=$* total_steps=200000 num_threads=1 \
 		checkpoint_interval=10000 logger.wandb=disabled logger.progress=false hydra.sweep.dir=benchmarks/results/$*_200k/runs \
 		'hydra.sweep.subdir=$${sors_run_name:_}'
-	$(PY) -m torchrl_sors.plot benchmarks/results/$*_200k/runs --ema 0.6 --steps 50000,100000,150000,200000 --paper \
+	$(PY) -m torchrl_sors.plot benchmarks/results/$*_200k/runs --ema 0.6 --steps 50000,100000,150000,200000 --paper --details \
 		--out benchmarks/results/$*_200k/figure.png --table benchmarks/results/$*_200k/table.md

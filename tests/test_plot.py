@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from torchrl_sors.plot import aggregate, comparison, load_runs, main, table
+from torchrl_sors.plot import aggregate, comparison, diagnostics, load_runs, main, per_seed, table
 
 # (env, algo, seed) -> raw CSV rows. hopper/sors/0 repeats step 2000 (the last value, 20, counts);
 # hopper/sors/2 stops early; walker/sors seeds evaluated at partly different steps.
@@ -16,6 +16,10 @@ RUNS = {
     ("walker", "sac_dense", 0): [(1000, 50), (2000, 60)],
     ("walker", "sac_dense", 1): [(1000, 70), (2000, 80)],
 }
+
+
+def runs_of(root):
+    return load_runs([root])
 
 
 def write_run(run_dir, env, algo, seed, rows):
@@ -120,12 +124,55 @@ def test_comparison_puts_the_paper_beside_ours_with_the_sors_over_sac_ratio(runs
     assert not any(line.startswith("| walker | SORS / SAC") for line in lines)
 
 
+def test_per_seed_gives_each_seeds_last_evaluation_at_or_before_each_step(runs):
+    lines = per_seed(runs, [500, 2000, 4000]).splitlines()
+    assert lines[0] == "| env | algo | seeds | 500 | 2000 | 4000 |"
+    # seed 0 repeats step 2000 (its last value, 20, counts); seed 2 stops at 3000 (34)
+    assert "| hopper | SORS | 0 / 1 / 2 | n/a / n/a / n/a | 20 / 22 / 24 | 40 / 42 / 34 |" in lines
+    assert "| walker | SORS | 0 / 1 | n/a / n/a | 100 / 120 | 200 / 220 |" in lines
+    assert len(lines) == 6
+
+
+def _scalars(run_dir, name, values):
+    path = run_dir / "logs" / "scalars" / f"{name}.csv"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("".join(f"{1000 * (i + 1)},{v}\n" for i, v in enumerate(values)))
+
+
+def test_diagnostics_summarise_each_runs_reward_csvs_and_wall_time(tmp_path):
+    write_run(tmp_path / "sors0", "hopper", "sors", 0, [(1000, 1.0)])
+    for name, values in {
+        "reward/accuracy": [0.5, 0.9, 1.0],
+        "reward/kendall_tau": [0.2, 0.8, 0.6],
+        "reward/learned_mean": [9.0, 0.25],
+        "reward/learned_std": [9.0, 0.125],
+        "time/wall": [60.0, 150.0],
+    }.items():
+        _scalars(tmp_path / "sors0", name, values)
+    write_run(tmp_path / "sac1", "hopper", "sac", 1, [(1000, 1.0)])
+    _scalars(tmp_path / "sac1", "time/wall", [30.0])
+    write_run(tmp_path / "sac0", "hopper", "sac", 0, [(1000, 1.0)])  # no wall-time CSV
+    lines = diagnostics(load_runs([tmp_path])).splitlines()
+    assert lines[2:] == [
+        "| hopper | SORS | 0 | 2.5 | 0.800 (0.500) | 0.600 (0.200) | 0.250 / 0.125 |",
+        "| hopper | SAC (delayed reward) | 0 | n/a | - | - | - |",
+        "| hopper | SAC (delayed reward) | 1 | 0.5 | - | - | - |",
+    ]
+
+
 def test_main_paper_needs_steps(multirun, tmp_path, capsys):
     with pytest.raises(SystemExit):
         main([str(multirun), "--out", str(tmp_path / "f.png"), "--paper"])
     assert "--paper needs --steps" in capsys.readouterr().err
     main([str(multirun), "--out", str(tmp_path / "f.png"), "--paper", "--steps", "2000,100000"])
     assert "| hopper | SORS / SAC (delayed) | 7.33x | 7.73x | 1.98x |" in (tmp_path / "f.md").read_text()
+    with pytest.raises(SystemExit):
+        main([str(multirun), "--out", str(tmp_path / "f.png"), "--details"])
+    assert "--details needs --steps" in capsys.readouterr().err
+    main([str(multirun), "--out", str(tmp_path / "f.png"), "--details", "--steps", "2000"])
+    assert (tmp_path / "f.md").read_text() == "\n".join(
+        [table(runs_of(multirun), [2000]), per_seed(runs_of(multirun), [2000]), diagnostics(runs_of(multirun))]
+    )
 
 
 def test_main_writes_png_and_table(multirun, runs, tmp_path, capsys):

@@ -3,7 +3,7 @@
 Usage::
 
     python -m torchrl_sors.plot RUN_DIR_OR_PARENT... [--out sors_figure.png] [--table sors_figure.md]
-                                [--ema 0.9] [--steps 25000,50000,75000,100000] [--paper]
+                                [--ema 0.9] [--steps 25000,50000,75000,100000] [--paper] [--details]
 
 Every directory below the given paths that holds ``config.yaml`` (with ``env.name``, ``algo`` and ``seed``) and
 ``logs/scalars/eval/true_return.csv`` (``step,value`` lines, no header) is one run. A duplicated step keeps its
@@ -14,6 +14,8 @@ seed's curve first (``s_0 = x_0``, ``s_t = ALPHA * s_{t-1} + (1 - ALPHA) * x_t``
 printed) gives the unsmoothed mean +- std (n seeds) at each ``--steps`` value, using each seed's last evaluation
 at or before that step ("n/a" if some seed has none); by default, at each group's last shared step. ``--paper``
 adds a second table: SORS and SAC (delayed, dense) beside the paper's values, with the ratio SORS / SAC-delayed.
+``--details`` adds each seed's value at ``--steps`` and, per run that learned a reward, its diagnostics over the
+run (pair accuracy, Kendall tau, the learned reward's scale) and its wall time, read from the same ``logs/scalars``.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from omegaconf import OmegaConf
 from torchrl_sors.config import run_label
 from torchrl_sors.paper_results import PAPER
 
-__all__ = ["Run", "load_runs", "aggregate", "table", "comparison", "plot", "main"]
+__all__ = ["Run", "load_runs", "aggregate", "table", "comparison", "per_seed", "diagnostics", "plot", "main"]
 
 CSV = Path("logs", "scalars", "eval", "true_return.csv")
 LABELS = {
@@ -151,8 +153,13 @@ def table(runs, steps=None) -> str:
 
 def _values_at(group, step) -> np.ndarray | None:
     """Each seed's last evaluation at or before ``step`` (None if some seed has none)."""
-    idx = [np.searchsorted(r.steps, step, side="right") - 1 for r in group]
+    idx = [_index_at(r, step) for r in group]
     return None if min(idx) < 0 else np.array([r.returns[i] for r, i in zip(group, idx)])
+
+
+def _index_at(run: Run, step: int) -> int:
+    """The index of the run's last evaluation at or before ``step`` (-1 if none)."""
+    return int(np.searchsorted(run.steps, step, side="right")) - 1
 
 
 def comparison(runs, steps) -> str:
@@ -190,6 +197,63 @@ def comparison(runs, steps) -> str:
                 ratio(PAPER.get((env, "sors"), {}).get(s), PAPER.get((env, "sac"), {}).get(s)) for s in paper_steps
             ]
             lines.append(f"| {env} | SORS / SAC (delayed) | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def per_seed(runs, steps) -> str:
+    """Markdown table of every seed's true return (its last evaluation at or before each of ``steps``,
+    "n/a" if none), per (env, algo), seeds in ascending order: ``a / b / c``."""
+    lines = ["| env | algo | seeds | " + " | ".join(map(str, steps)) + " |", "|---|---|---|" + "---|" * len(steps)]
+    for (env, algo), group in _groups(runs).items():
+        group = sorted(group, key=lambda r: r.seed)
+        cells = []
+        for step in steps:
+            idx = [_index_at(r, step) for r in group]
+            cells.append(" / ".join("n/a" if i < 0 else f"{r.returns[i]:.0f}" for r, i in zip(group, idx)))
+        seeds = " / ".join(str(r.seed) for r in group)
+        lines.append(f"| {env} | {LABELS.get(algo, algo)} | {seeds} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _scalar(run: Run, name: str) -> np.ndarray:
+    """The values of ``logs/scalars/<name>.csv`` of ``run`` in step order (empty if it has none)."""
+    path = run.path / "logs" / "scalars" / f"{name}.csv"
+    return _read_csv(path)[1] if path.is_file() else np.empty(0)
+
+
+def diagnostics(runs) -> str:
+    """Markdown table, one row per run: its wall time (``time/wall``, minutes) and, for a run that
+    learned a reward (it logged ``reward/accuracy``; "-" otherwise), the pair accuracy (each reward
+    round's mean over its pairs) averaged over the run and its minimum, the Kendall tau of learned
+    against true episode returns (median and minimum over the run) and the learned reward's per-step
+    mean and std at the last log."""
+    lines = [
+        "| env | algo | seed | wall (min) | pair accuracy, mean (min) | Kendall tau, median (min) "
+        "| learned reward mean / std, last |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for (env, algo), group in _groups(runs).items():
+        for run in sorted(group, key=lambda r: r.seed):
+            wall, acc, tau, mean, std = (
+                _scalar(run, name)
+                for name in (
+                    "time/wall",
+                    "reward/accuracy",
+                    "reward/kendall_tau",
+                    "reward/learned_mean",
+                    "reward/learned_std",
+                )
+            )
+            cells = [f"{wall[-1] / 60:.1f}" if len(wall) else "n/a"]
+            if len(acc):
+                cells += [
+                    f"{acc.mean():.3f} ({acc.min():.3f})",
+                    f"{np.median(tau):.3f} ({tau.min():.3f})" if len(tau) else "n/a",
+                    f"{mean[-1]:.3f} / {std[-1]:.3f}" if len(mean) and len(std) else "n/a",
+                ]
+            else:
+                cells += ["-"] * 3
+            lines.append(f"| {env} | {LABELS.get(algo, algo)} | {run.seed} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -254,9 +318,13 @@ def main(argv=None) -> None:
     parser.add_argument(
         "--paper", action="store_true", help="also the comparison with the paper's values (needs --steps)"
     )
+    parser.add_argument(
+        "--details", action="store_true", help="also each seed's values and the reward diagnostics (needs --steps)"
+    )
     args = parser.parse_args(argv)
-    if args.paper and not args.steps:
-        parser.error("--paper needs --steps (the steps of our columns)")
+    for flag in ("paper", "details"):
+        if getattr(args, flag) and not args.steps:
+            parser.error(f"--{flag} needs --steps (the steps of our columns)")
     missing = [p for p in args.paths if not Path(p).exists()]
     if missing:
         parser.error(f"no such path: {', '.join(missing)}")
@@ -269,6 +337,8 @@ def main(argv=None) -> None:
     text = table(runs, args.steps)
     if args.paper:
         text += "\n" + comparison(runs, args.steps)
+    if args.details:
+        text += "\n" + per_seed(runs, args.steps) + "\n" + diagnostics(runs)
     table_path = args.table or args.out.with_suffix(".md")
     table_path.parent.mkdir(parents=True, exist_ok=True)
     table_path.write_text(text)
