@@ -29,3 +29,51 @@ def test_throughput_benchmark_reports_steps_and_split():
     out = run("throughput.py", "--algo", "sac", "--steps", "100")
     assert "env steps/s over 100 steps" in out and "sac_update=" in out and "collect=" in out
     assert "start-up (imports, env, nets)" in out
+
+
+def test_reward_alignment_restores_a_sors_run_and_agrees_with_its_own_diagnostics(tmp_path):
+    import numpy as np
+    from omegaconf import OmegaConf
+
+    sys.path.insert(0, str(BENCH))
+    try:
+        import reward_alignment
+    finally:
+        sys.path.remove(str(BENCH))
+    from tests.test_trainer import tiny_config
+    from torchrl_sors.config import Algo
+    from torchrl_sors.trainer import Trainer
+
+    run_dir = tmp_path / "run"
+    cfg = tiny_config()
+    trainer = Trainer(cfg, run_dir)
+    trainer.train()
+    OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")  # as train.py writes it
+    files = {p: p.stat().st_mtime_ns for p in run_dir.rglob("*")}
+    restored = reward_alignment._trainer(run_dir, tmp_path / "copy")
+    assert restored.env_steps == trainer.env_steps and restored.reward_updates == trainer.reward_updates
+    # over the run's own Kendall window, the same tau as the trainer's diagnostic
+    a = reward_alignment.alignment(restored, cfg.reward.kendall_episodes)
+    assert a["tau"] == trainer._reward_diagnostics()["reward/kendall_tau"]
+    index, episode_id, _ = trainer.pairs.latest_episodes(cfg.reward.kendall_episodes)
+    steps = trainer.storage[index]
+    learned = trainer.reward_net.reward(trainer.reward_net.inputs(steps)).reshape(-1).detach().double().numpy()
+    true = steps["next", "dense_reward"].reshape(-1).double().numpy()
+    assert a["steps"] == len(true) and np.isclose(a["step_r"], np.corrcoef(learned, true)[0, 1])
+    ids = episode_id.numpy()
+    means = [np.bincount(ids, v) / np.bincount(ids) for v in (learned, true)]
+    within = np.corrcoef(learned - means[0][ids], true - means[1][ids])[0, 1]
+    assert np.isclose(a["within_r"], within)
+    restored.reward_learner.close()
+    trainer.reward_learner.close()
+    assert {p: p.stat().st_mtime_ns for p in run_dir.rglob("*")} == files  # the run dir is only read
+    # the command line prints one row per run, and refuses a run without a learned reward
+    out = run("reward_alignment.py", str(run_dir), "--episodes", "5")
+    assert f"| run | {trainer.env_steps} | 5 |" in out
+    sac_dir = tmp_path / "sac"
+    sac_dir.mkdir()
+    OmegaConf.save(OmegaConf.structured(tiny_config(algo=Algo.sac)), sac_dir / "config.yaml")
+    fail = subprocess.run(
+        [sys.executable, str(BENCH / "reward_alignment.py"), str(sac_dir)], capture_output=True, text=True
+    )
+    assert fail.returncode != 0 and "not sors" in fail.stderr
