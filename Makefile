@@ -61,7 +61,7 @@ reproduce-hopper-toolkit: setup
 # figure, the table and the comparison with the paper (benchmarks/results/ENV_200k/). Every run
 # checkpoints each 10k steps: rerunning the target resumes unfinished runs where they stopped.
 # Walker2d took 1.6 h on the 2-core machine, two runs at a time (SORS 21-50 min a run, SAC 11-12);
-# HalfCheetah's SORS runs take about 1 h each (1000-step episodes: 80,000 rows per reward step).
+# HalfCheetah took 2.3 h: SORS about 1 h a run (1000-step episodes: 80,000 rows per reward step), SAC 12-13 min.
 reproduce-walker2d reproduce-halfcheetah: reproduce-%: setup
 	$(PY) -m torchrl_sors.train -m seed=0,1,2 algo=sors,sac,sac_dense +env=$* total_steps=200000 num_threads=1 \
 		checkpoint_interval=10000 logger.wandb=disabled logger.progress=false hydra.sweep.dir=benchmarks/results/$*_200k/runs \
