@@ -1,7 +1,9 @@
-"""Atomic, pickle-free checkpoints of a training run."""
+"""Atomic, pickle-free checkpoints of a training run, and what a resume needs besides: logs cut
+back to the checkpoint's step, loaded state moved to the storage's device."""
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import random
@@ -12,7 +14,16 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "rng_state", "set_rng_state", "latest_checkpoint"]
+__all__ = [
+    "CheckpointError",
+    "save_checkpoint",
+    "load_checkpoint",
+    "rng_state",
+    "set_rng_state",
+    "latest_checkpoint",
+    "to_device",
+    "truncate_logs",
+]
 
 FORMAT = "torchrl_sors-checkpoint-v1"
 KEEP = 2  # checkpoints kept on disk; the older one is a fallback, never needed for atomicity
@@ -107,3 +118,28 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     if state.get("env_steps") != meta["step"]:
         raise CheckpointError(f"{path}: state step {state.get('env_steps')} disagrees with meta.json {meta['step']}.")
     return state
+
+
+def to_device(state, device: torch.device):
+    """``state`` (nested dicts and lists of tensors) with every tensor on ``device``."""
+    if isinstance(state, torch.Tensor):
+        return state.to(device)
+    if isinstance(state, dict):  # a copy, keeping the type and attributes (a state dict's `_metadata`)
+        out = copy.copy(state)
+        for key, value in state.items():
+            out[key] = to_device(value, device)
+        return out
+    if isinstance(state, (list, tuple)):
+        return type(state)(to_device(value, device) for value in state)
+    return state
+
+
+def truncate_logs(scalars_dir: Path, step: int) -> None:
+    """Drops CSV rows logged after ``step`` (by a run killed after its last checkpoint)."""
+    for path in Path(scalars_dir).rglob("*.csv"):
+        rows = path.read_text().splitlines()
+        kept = [row for row in rows if row and int(row.split(",", 1)[0]) <= step]
+        if len(kept) != len(rows):
+            tmp = path.with_suffix(".csv.tmp")
+            tmp.write_text("".join(row + "\n" for row in kept))
+            tmp.replace(path)

@@ -11,7 +11,6 @@ updates; with SORS the SAC updates start after the first reward update.
 from __future__ import annotations
 
 import contextlib
-import copy
 import functools
 import time
 import uuid
@@ -20,12 +19,10 @@ from pathlib import Path
 import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule
 from torchrl._utils import timeit
 from torchrl.collectors import AsyncCollector, Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import ExplorationType, set_exploration_type
-from torchrl.modules import MLP
 from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
 
@@ -37,23 +34,18 @@ from torchrl_sors.checkpoint import (
     rng_state,
     save_checkpoint,
     set_rng_state,
+    to_device,
+    truncate_logs,
 )
 from torchrl_sors.compiled_sac import METRICS, CompiledSACUpdate
 from torchrl_sors.config import ALGOS, Agent, RewardSource, TrainConfig, default_threads, run_label
-from torchrl_sors.diagnostics import kendall_tau
 from torchrl_sors.envs import make_env
-from torchrl_sors.group_sampler import TrajectoryGroupSampler
 from torchrl_sors.heap import keep_freed_memory
 from torchrl_sors.ircr import EpisodeStepSampler, GuidanceReward
 from torchrl_sors.lean_collector import LeanCollector
 from torchrl_sors.lean_collector import unsupported as lean_unsupported
-from torchrl_sors.pair_sampler import TrajectoryPairSampler
-from torchrl_sors.preference_loss import PreferenceLoss, episode_returns, module_step_rewards
 from torchrl_sors.relabel_cache import RelabelCache
-from torchrl_sors.reward_ensemble import RewardEnsemble
-from torchrl_sors.reward_learner import RewardLearner
-from torchrl_sors.reward_relabel import RewardRelabel
-from torchrl_sors.rrd import EpisodeSubsetSampler, ReturnDecompositionLoss
+from torchrl_sors.reward_sources import RRDReward, SORSReward, reward_diagnostics
 from torchrl_sors.td3_agent import TD3Agent
 
 __all__ = ["Trainer", "NonFiniteError"]
@@ -73,10 +65,6 @@ NOT_STORED = tuple(
     for prefix in ((), ("next",))
     for key in ("episode_reward", "episode_dense_reward", "delayed_reward_sum", "delayed_reward_steps")
 ) + ("loc", "scale")
-
-
-#: What RRD's sampler adds per step (the loss reads them).
-RRD_INFO = ("episode_id", "episode_return", "episode_length", "subset_size")
 
 
 class NonFiniteError(FloatingPointError):
@@ -136,62 +124,25 @@ class Trainer:
             self.sac_rb.append_transform(GuidanceReward(self.ircr_sampler))
         else:
             self.sac_rb = TensorDictReplayBuffer(storage=self.storage)  # batch sizes given per sample
-        if self.rrd:
-            self._build_rrd()
-        if self.sors:
-            rc = cfg.reward
-            # The labels order episodes by the same (discounted or not) return as the loss: Eq. (1).
-            # A concurrent learner draws pairs on its own thread from its own generator (set on the
-            # sampler only: `pair_rb.set_rng` would also give it to the shared storage, whose
-            # generator drives the SAC buffer's RandomSampler in the main thread).
-            # group_size > 2: groups of k episodes for the listwise (Plackett-Luce) loss
-            common = {
-                "num_members": rc.num_members if rc.per_member_pairs else None,
-                "discount": rc.discount,
-                "generator": torch.Generator().manual_seed(cfg.seed + 7919) if rc.concurrent else None,
-            }
-            if rc.group_size == 2:
-                self.pairs = TrajectoryPairSampler(num_pairs=rc.num_pairs, **common)
-            else:
-                self.pairs = TrajectoryGroupSampler(num_groups=rc.num_pairs, group_size=rc.group_size, **common)
-            self.pair_rb = TensorDictReplayBuffer(storage=self.storage, sampler=self.pairs, batch_size=rc.num_pairs)
-            self.reward_net = RewardEnsemble.from_env(self.env, preset=rc.arch.value, num_members=rc.num_members).to(
-                device
-            )
-            pref_loss = PreferenceLoss(
-                self.reward_net,
-                discount=rc.discount,
-                precision=rc.precision,
-                kernel=rc.kernel,
-                chunk_size=rc.chunk_size,
-                group_size=rc.group_size,
-            )
-            decay = [p for n, p in self.reward_net.named_parameters() if not n.endswith("bias")]
-            no_decay = [p for n, p in self.reward_net.named_parameters() if n.endswith("bias")]
-            reward_optim = torch.optim.AdamW(
-                [{"params": decay, "weight_decay": rc.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-                lr=rc.lr,
-                fused=True,  # one kernel for all parameters: 0.10 against 0.31 ms per step (1 thread)
-            )
-            # Pairs are drawn and gathered under the sampler's lock, which the writes below take too:
-            # safe with the background learner. Only the keys the loss reads are gathered (a pair
-            # sample is up to 80,000 steps: all stored keys took ~16 ms on HalfCheetah).
-            draw = self.pairs.sample_pairs if rc.group_size == 2 else self.pairs.sample_groups
-            sample_pairs = functools.partial(draw, self.storage, keys=self.reward_net.in_keys)
-            self.reward_learner = RewardLearner(
-                pref_loss,
-                reward_optim,
-                sample_pairs,
-                steps=rc.steps_per_update,
-                concurrent=rc.concurrent,
+        if self.rrd:  # an MLP fitted by return decomposition, relabelling every agent batch
+            self.rrd_reward = RRDReward(self.env, self.storage, cfg.reward, device=device)
+            self.rrd_sampler, self.reward_net = self.rrd_reward.sampler, self.rrd_reward.reward_net
+            self.sac_rb.append_transform(self.rrd_reward.relabel)
+        if self.sors:  # the preference-learned ensemble, and SAC's batches relabelled with it
+            self.sors_reward = SORSReward(
+                self.env,
+                self.storage,
+                cfg.reward,
+                seed=cfg.seed,
+                capacity=cfg.buffer_size,
                 flush_denormal=cfg.flush_denormal,
+                device=device,
             )
-            self.reward_net = self.reward_learner.reward_net  # relabels; a copy of the trained net if concurrent
-            relabel = RewardRelabel(self.reward_net)  # fresh r_theta on every batch
-            if rc.relabel_cache:  # ... computed once per stored row and reward round
-                self.relabel_cache = RelabelCache(relabel, cfg.buffer_size)
-            else:
-                self.sac_rb.append_transform(relabel)
+            self.pairs, self.pair_rb = self.sors_reward.pairs, self.sors_reward.pair_rb
+            self.reward_learner, self.reward_net = self.sors_reward.learner, self.sors_reward.reward_net
+            self.relabel_cache = self.sors_reward.relabel_cache
+            if self.relabel_cache is None:
+                self.sac_rb.append_transform(self.sors_reward.relabel)
         self.env_steps = self.sac_updates = self.reward_updates = self.episodes = 0  # sac_updates: the agent's
         self.wall_before = 0.0  # training seconds of earlier sessions of a resumed run
         self._wall_start = time.perf_counter()
@@ -303,37 +254,12 @@ class Trainer:
                 self.save()
 
     # ---- updates -------------------------------------------------------------------------------
-    def _build_rrd(self) -> None:
-        """reward=rrd: an MLP r_theta(s, a) fitted by randomized return decomposition (Ren et al.,
-        ICLR 2022) on step subsets of stored complete episodes, relabelling every agent batch."""
-        rc = self.cfg.reward
-        self.rrd_sampler = EpisodeSubsetSampler(subset_size=rc.rrd_subset_size)
-        self.rrd_rb = TensorDictReplayBuffer(storage=self.storage, sampler=self.rrd_sampler, batch_size=rc.rrd_episodes)
-        mlp = MLP(
-            out_features=1, num_cells=list(rc.rrd_hidden_sizes), activation_class=torch.nn.ReLU, device=self.cfg.device
-        )
-        self.reward_net = TensorDictModule(mlp, in_keys=["observation", "action"], out_keys=["learned_reward"])
-        with torch.no_grad():
-            self.reward_net(self.env.fake_tensordict().to(self.cfg.device))  # initialise the lazy layers
-        self.rrd_loss = ReturnDecompositionLoss(self.reward_net)
-        self.rrd_optim = torch.optim.Adam(self.reward_net.parameters(), lr=rc.rrd_lr)
-        self.sac_rb.append_transform(RewardRelabel(self.reward_net))
-
     def _update_rrd(self, *, diagnose: bool) -> None:
         """One round of RRD least-squares steps (as many as the agent's updates), before the agent's."""
-        keys = [*self.reward_net.in_keys, ("next", "done")]
-        losses = []
-        with timeit("reward_update"):
-            for _ in range(self.cfg.sac.updates_per_round):
-                sample = self.rrd_rb.sample().select(*keys, *RRD_INFO, strict=False)
-                loss = self.rrd_loss(sample)["loss_rrd"]
-                self.rrd_optim.zero_grad()
-                loss.backward()
-                self.rrd_optim.step()
-                losses.append(loss.detach())
-                self.reward_updates += 1
-        self._metrics["reward/loss_rrd"] = torch.stack(losses).mean().item()
-        if diagnose or self.reward_updates == len(losses):
+        steps = self.cfg.sac.updates_per_round
+        self._metrics["reward/loss_rrd"] = self.rrd_reward.update(steps)
+        self.reward_updates += steps
+        if diagnose or self.reward_updates == steps:
             self._check_finite("RRD reward parameters", self.reward_net.parameters())
             self._metrics.update(self._reward_diagnostics())
 
@@ -372,26 +298,10 @@ class Trainer:
         self._metrics.update({f"reward/{k}": done[k] for k in ("loss", "accuracy", "return_gap")})
         self._metrics.update(self._reward_diagnostics())
 
-    @torch.no_grad()
     def _reward_diagnostics(self) -> dict[str, float]:
         """Kendall tau between learned and true returns of recent episodes, and the reward's scale."""
-        episodes = self.pairs if self.sors else self.rrd_sampler
-        with episodes.lock:
-            index, episode_id, _ = episodes.latest_episodes(self.cfg.reward.kendall_episodes)
-            steps = self.storage[index]
-        n = int(episode_id.max()) + 1
-        episode_id = episode_id.to(steps.device or "cpu")  # the bookkeeping is on the CPU
-        if self.sors:
-            learned = self.reward_net.reward(self.reward_net.inputs(steps)).reshape(-1)
-        else:
-            learned = module_step_rewards(self.reward_net, steps, (steps.numel(),), "RRD diagnostics")
-        true = steps["next", "dense_reward"].reshape(-1)
-        tau = kendall_tau(episode_returns(learned, episode_id, n), episode_returns(true, episode_id, n))
-        return {
-            "reward/kendall_tau": tau,
-            "reward/learned_mean": learned.mean().item(),
-            "reward/learned_std": learned.std().item(),
-        }
+        reward = self.sors_reward if self.sors else self.rrd_reward
+        return reward_diagnostics(reward, self.storage, self.cfg.reward.kendall_episodes)
 
     def _update_sac(self) -> None:
         if self.sac_step is not None:
@@ -554,14 +464,9 @@ class Trainer:
         else:
             state.update(sac_loss=self.sac_loss.state_dict(), sac_optim=self.sac_optim.state_dict())
         if self.rrd:
-            state["rrd"] = {
-                "reward_net": self.reward_net.state_dict(),
-                "optim": self.rrd_optim.state_dict(),
-                "sampler": self.rrd_sampler.state_dict(),
-            }
-        if self.sors:  # a round in flight draws pairs: finish it first, so the sampler's state is final
-            state["reward_learner"] = self.reward_learner.state_dict()
-            state["pair_sampler"] = self.pairs.state_dict()  # holds its generator's state
+            state["rrd"] = self.rrd_reward.state_dict()
+        if self.sors:  # reward_learner, pair_sampler (with its generator's state)
+            state.update(self.sors_reward.state_dict())
         if self.relabel_cache is not None:
             state["relabel_cache"] = self.relabel_cache.state_dict()
         return state
@@ -595,19 +500,14 @@ class Trainer:
             self.sac_step.bind()  # the optimiser's state tensors were replaced
         # Checkpoints load on the CPU; the stored transitions go back to the storage's device.
         rb_state = dict(state["replay_buffer"])
-        rb_state["_storage"] = _to_device(rb_state["_storage"], self.storage.device)
+        rb_state["_storage"] = to_device(rb_state["_storage"], self.storage.device)
         self.sac_rb.load_state_dict(rb_state)
         if self.sors:
-            self.pairs.load_state_dict(state["pair_sampler"])
-            self.reward_learner.load_state_dict(state["reward_learner"])
-            if "pair_rng" in state and self.pairs.generator is not None:  # checkpoints of earlier versions
-                self.pairs.generator.set_state(state["pair_rng"])
+            self.sors_reward.load_state_dict(state)
         if self.relabel_cache is not None and "relabel_cache" in state:  # else every row is recomputed
             self.relabel_cache.load_state_dict(state["relabel_cache"])
         if self.rrd:
-            self.reward_net.load_state_dict(state["rrd"]["reward_net"])
-            self.rrd_optim.load_state_dict(state["rrd"]["optim"])
-            self.rrd_sampler.load_state_dict(state["rrd"]["sampler"])
+            self.rrd_reward.load_state_dict(state["rrd"])
         for index in self._episode_indexes():
             index.drop_open_episodes()  # the envs restart: their unfinished episodes never end
         set_rng_state(state["rng"])
@@ -621,28 +521,3 @@ def _worker_env(cfg, seed: int):
     """The training env in an asynchronous collector's worker process, on one thread."""
     torch.set_num_threads(1)
     return make_env(cfg, seed=seed)
-
-
-def _to_device(state, device: torch.device):
-    """``state`` (nested dicts and lists of tensors) with every tensor on ``device``."""
-    if isinstance(state, torch.Tensor):
-        return state.to(device)
-    if isinstance(state, dict):  # a copy, keeping the type and attributes (a state dict's `_metadata`)
-        out = copy.copy(state)
-        for key, value in state.items():
-            out[key] = _to_device(value, device)
-        return out
-    if isinstance(state, (list, tuple)):
-        return type(state)(_to_device(value, device) for value in state)
-    return state
-
-
-def truncate_logs(scalars_dir: Path, step: int) -> None:
-    """Drops CSV rows logged after ``step`` (by a run killed after its last checkpoint)."""
-    for path in Path(scalars_dir).rglob("*.csv"):
-        rows = path.read_text().splitlines()
-        kept = [row for row in rows if row and int(row.split(",", 1)[0]) <= step]
-        if len(kept) != len(rows):
-            tmp = path.with_suffix(".csv.tmp")
-            tmp.write_text("".join(row + "\n" for row in kept))
-            tmp.replace(path)
