@@ -35,12 +35,12 @@ from torchrl_sors.checkpoint import latest_checkpoint
 from torchrl_sors.config import RewardSource, TrainConfig, apply_preset
 from torchrl_sors.diagnostics import kendall_tau
 from torchrl_sors.preference_loss import episode_returns
+from torchrl_sors.reward_sources import latest_episode_steps
 from torchrl_sors.trainer import Trainer
 
 
 def _pearson(x: torch.Tensor, y: torch.Tensor) -> float:
-    x, y = x.double() - x.double().mean(), y.double() - y.double().mean()
-    return float((x * y).sum() / (x.norm() * y.norm()))
+    return float(torch.corrcoef(torch.stack([x, y]))[0, 1])
 
 
 def _trainer(run_dir: Path, tmp: Path) -> Trainer:
@@ -62,10 +62,8 @@ def _trainer(run_dir: Path, tmp: Path) -> Trainer:
 @torch.no_grad()
 def alignment(trainer: Trainer, episodes: int) -> dict[str, float]:
     """Kendall tau of episode returns and step / within-episode correlations of r_theta with the dense reward."""
-    index, episode_id, _ = trainer.pairs.latest_episodes(episodes)
-    steps = trainer.storage[index]
-    n = int(episode_id.max()) + 1
-    learned = trainer.reward_net.reward(trainer.reward_net.inputs(steps)).reshape(-1).double()
+    steps, episode_id, n = latest_episode_steps(trainer.sors_reward, trainer.storage, episodes)
+    learned = trainer.sors_reward.step_rewards(steps).double()
     true = steps["next", "dense_reward"].reshape(-1).double()
     learned_ret, true_ret = episode_returns(learned, episode_id, n), episode_returns(true, episode_id, n)
     length = torch.bincount(episode_id, minlength=n).double()

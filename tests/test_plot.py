@@ -18,10 +18,6 @@ RUNS = {
 }
 
 
-def runs_of(root):
-    return load_runs([root])
-
-
 def write_run(run_dir, env, algo, seed, rows):
     scalars = run_dir / "logs" / "scalars" / "eval"
     scalars.mkdir(parents=True)
@@ -160,7 +156,7 @@ def test_diagnostics_summarise_each_runs_reward_csvs_and_wall_time(tmp_path):
     ]
 
 
-def test_main_paper_needs_steps(multirun, tmp_path, capsys):
+def test_main_paper_needs_steps(multirun, runs, tmp_path, capsys):
     with pytest.raises(SystemExit):
         main([str(multirun), "--out", str(tmp_path / "f.png"), "--paper"])
     assert "--paper needs --steps" in capsys.readouterr().err
@@ -171,7 +167,7 @@ def test_main_paper_needs_steps(multirun, tmp_path, capsys):
     assert "--details needs --steps" in capsys.readouterr().err
     main([str(multirun), "--out", str(tmp_path / "f.png"), "--details", "--steps", "2000"])
     assert (tmp_path / "f.md").read_text() == "\n".join(
-        [table(runs_of(multirun), [2000]), per_seed(runs_of(multirun), [2000]), diagnostics(runs_of(multirun))]
+        [table(runs, [2000]), per_seed(runs, [2000]), diagnostics(runs)]
     )
 
 

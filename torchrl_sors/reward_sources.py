@@ -24,7 +24,7 @@ from torchrl_sors.reward_learner import RewardLearner
 from torchrl_sors.reward_relabel import RewardRelabel
 from torchrl_sors.rrd import EpisodeSubsetSampler, ReturnDecompositionLoss
 
-__all__ = ["SORSReward", "RRDReward", "reward_diagnostics"]
+__all__ = ["SORSReward", "RRDReward", "latest_episode_steps", "reward_diagnostics"]
 
 #: What RRD's sampler adds per step (the loss reads them).
 RRD_INFO = ("episode_id", "episode_return", "episode_length", "subset_size")
@@ -200,16 +200,23 @@ class RRDReward:
         self.sampler.load_state_dict(state["sampler"])
 
 
-@torch.no_grad()
-def reward_diagnostics(reward: SORSReward | RRDReward, storage: Storage, episodes: int) -> dict[str, float]:
-    """Kendall tau between learned and true returns of the ``episodes`` newest complete episodes,
-    and the learned reward's per-step mean and std over their steps."""
+def latest_episode_steps(reward: SORSReward | RRDReward, storage: Storage, episodes: int):
+    """The steps of the ``episodes`` newest complete stored episodes, gathered under the episode
+    bookkeeping's lock: ``(steps, episode_id, n)``, ``episode_id`` (0 = the oldest of the ``n``)
+    on the steps' device."""
     index_of = reward.pairs if isinstance(reward, SORSReward) else reward.sampler
     with index_of.lock:
         index, episode_id, _ = index_of.latest_episodes(episodes)
         steps = storage[index]
     n = int(episode_id.max()) + 1
-    episode_id = episode_id.to(steps.device or "cpu")  # the bookkeeping is on the CPU
+    return steps, episode_id.to(steps.device or "cpu"), n  # the bookkeeping is on the CPU
+
+
+@torch.no_grad()
+def reward_diagnostics(reward: SORSReward | RRDReward, storage: Storage, episodes: int) -> dict[str, float]:
+    """Kendall tau between learned and true returns of the ``episodes`` newest complete episodes,
+    and the learned reward's per-step mean and std over their steps."""
+    steps, episode_id, n = latest_episode_steps(reward, storage, episodes)
     learned = reward.step_rewards(steps)
     true = steps["next", "dense_reward"].reshape(-1)
     tau = kendall_tau(episode_returns(learned, episode_id, n), episode_returns(true, episode_id, n))
