@@ -294,3 +294,52 @@ def test_forward_outside_an_env_raises():
     td = TensorDict(next=TensorDict(reward=torch.ones(4, 1), batch_size=[4]), batch_size=[4])
     with pytest.raises(RuntimeError, match="env transform"):
         DelayedReward(5)(td)
+
+
+# ---- misuse: applied twice, keys that collide or do not exist (issue 19) --------------------
+
+
+@pytest.mark.parametrize(
+    ("second", "key"),
+    [
+        (DelayedReward(20), "(dense_reward|delayed_reward_sum)"),
+        (DelayedReward(20, dense_reward_key="d2"), "delayed_reward_sum"),
+    ],
+    ids=["same-keys", "other-dense-key"],
+)
+def test_issue19_item3_applied_twice_in_a_compose_is_refused(second, key):
+    # A second DelayedReward would delay the delayed reward and overwrite dense_reward (or the first
+    # one's running sum) with it: refused before any step is taken, naming the key.
+    env = TransformedEnv(GymEnv(ENV_NAME), Compose(DoubleToFloat(), DelayedReward(20), second))
+    with pytest.raises(ValueError, match=rf"already holds \w+='{key}'.*applied twice"):
+        env.rollout(3)
+
+
+def test_issue19_item3_applied_inside_and_outside_a_batched_env_is_refused():
+    def per_env():
+        return TransformedEnv(GymEnv(ENV_NAME), DelayedReward(20))
+
+    env = TransformedEnv(SerialEnv(2, per_env), DelayedReward(20))
+    try:
+        with pytest.raises(ValueError, match=r"already holds \w+='(dense_reward|delayed_reward_sum)'.*applied twice"):
+            env.rollout(3)
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("dense_key", ["reward", ("reward",)])
+def test_issue19_item3_dense_key_equal_to_the_reward_key_is_refused(dense_key):
+    # The delayed payments would overwrite the env's own reward: refused at construction.
+    with pytest.raises(ValueError, match=r"dense_reward_key=.*reward.* equals reward_key='reward'"):
+        DelayedReward(20, dense_reward_key=dense_key)
+
+
+def test_issue19_item3_state_key_equal_to_a_reward_key_is_refused():
+    with pytest.raises(ValueError, match=r"accumulator_key='dense_reward' equals dense_reward_key='dense_reward'"):
+        DelayedReward(20, accumulator_key="dense_reward")
+
+
+def test_issue19_item12_missing_reward_key_names_it_and_the_env_reward_keys():
+    env = TransformedEnv(GymEnv(ENV_NAME), DelayedReward(20, reward_key="foo"))
+    with pytest.raises(KeyError, match=r"reward_key='foo' is not .* reward keys are \['reward'\]"):
+        env.rollout(3)

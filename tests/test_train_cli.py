@@ -1,6 +1,7 @@
 """The trainer as a user runs it: `python -m torchrl_sors.train ...` in a subprocess."""
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -122,19 +123,103 @@ def test_sigterm_checkpoints_and_exits_then_resumes(tmp_path):
     assert "done: 2500 env steps" in train(f"resume={run_dir}", cwd=tmp_path).stdout
 
 
-def test_corrupt_or_foreign_checkpoint_gives_a_clear_error(tmp_path):
-    run_dir = tmp_path / "run"
-    train(*SMOKE, "total_steps=500", "logger.wandb=disabled", f"hydra.run.dir={run_dir}", cwd=tmp_path)
-    state = run_dir / "checkpoints" / "step_000000500" / "state.pt"
-    data = state.read_bytes()
-    state.write_bytes(data[: len(data) // 2])
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    """A finished smoke run of 1000 env steps (checkpoints at 500 and 1000); copy it before changing it."""
+    root = tmp_path_factory.mktemp("finished")
+    train(*SMOKE, "total_steps=1000", "logger.wandb=disabled", f"hydra.run.dir={root / 'run'}", cwd=root)
+    return root / "run"
+
+
+def _copy_run(run: Path, tmp_path: Path) -> Path:
+    shutil.copytree(run, tmp_path / "run")
+    return tmp_path / "run"
+
+
+def test_issue19_item9_corrupt_newest_checkpoint_falls_back_to_the_previous_one(finished_run, tmp_path):
+    run_dir = _copy_run(finished_run, tmp_path)
+    newest = run_dir / "checkpoints" / "step_000001000" / "state.pt"
+    newest.write_bytes(newest.read_bytes()[:1000])
+    out = train(f"resume={run_dir}", "total_steps=1500", cwd=tmp_path)
+    assert "skipped 1 checkpoint(s)" in out.stderr and "step_000001000/state.pt is corrupt" in out.stderr
+    assert "Resuming from" in out.stderr and "step_000000500" in out.stderr
+    assert "done: 1500 env steps" in out.stdout
+    assert [s for s, _ in scalars(run_dir, "eval/true_return")] == [0, 500, 1000, 1500]  # one row per step
+
+
+def test_corrupt_or_foreign_checkpoints_give_a_clear_error(finished_run, tmp_path):
+    run_dir = _copy_run(finished_run, tmp_path)
+    for step in (500, 1000):  # every kept checkpoint corrupt: nothing to fall back to
+        state = run_dir / "checkpoints" / f"step_{step:09d}" / "state.pt"
+        state.write_bytes(state.read_bytes()[: state.stat().st_size // 2])
+    out = train(f"resume={run_dir}", cwd=tmp_path, check=False)
+    assert out.returncode != 0 and "corrupt or truncated" in out.stderr and "no kept checkpoint" in out.stderr
+
+    # a pickled object where tensors are expected is refused, not executed
+    for step in (500, 1000):
+        torch.save({"env_steps": step, "payload": Path("/")}, run_dir / "checkpoints" / f"step_{step:09d}" / "state.pt")
     out = train(f"resume={run_dir}", cwd=tmp_path, check=False)
     assert out.returncode != 0 and "corrupt or truncated" in out.stderr
 
-    # a pickled object where tensors are expected is refused, not executed
-    torch.save({"env_steps": 500, "payload": Path("/")}, state)
-    out = train(f"resume={run_dir}", cwd=tmp_path, check=False)
-    assert out.returncode != 0 and "corrupt or truncated" in out.stderr
+
+def test_issue19_item2_resume_extends_the_run_and_takes_logging_keys_leaving_no_stray_dir(finished_run, tmp_path):
+    run_dir = _copy_run(finished_run, tmp_path)
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    hydra_record = (run_dir / ".hydra" / "overrides.yaml").read_text()
+    out = train(f"resume={run_dir}", "total_steps=1500", "eval_interval=250", "logger.log_interval=500", cwd=cwd)
+    assert "done: 1500 env steps" in out.stdout
+    assert [s for s, _ in scalars(run_dir, "eval/true_return")] == [0, 500, 1000, 1250, 1500]
+    assert [s for s, _ in scalars(run_dir, "counters/sac_updates")][-2:] == [1000, 1500]
+    saved = OmegaConf.load(run_dir / "config.yaml")  # the next resume goes on from the extended run
+    assert (saved.total_steps, saved.eval_interval, saved.logger.log_interval) == (1500, 250, 500)
+    assert list(cwd.iterdir()) == []  # no outputs/resumed/... directory
+    assert (run_dir / ".hydra" / "overrides.yaml").read_text() == hydra_record  # the run's own record kept
+    # repeating the run's own settings is no change
+    assert "done: 1500 env steps" in train(f"resume={run_dir}", "+env=hopper", "seed=0", cwd=cwd).stdout
+
+
+REFUSED_ON_RESUME = [
+    (["+env=walker2d"], "env.id (the run has 'Hopper-v5', the command line 'Walker2d-v5')"),
+    (["reward.num_members=2"], "reward.num_members (the run has 4, the command line 2)"),
+    (["algo=sac"], "algo (the run has 'sors', the command line 'sac')"),
+    (["total_steps=2000", "sac.batch_size=64"], "sac.batch_size (the run has 100, the command line 64)"),
+    (["reward=rrd"], "reward.source (the run has 'sors', the command line 'rrd')"),
+]
+
+
+@pytest.mark.parametrize(("args", "message"), REFUSED_ON_RESUME, ids=[" ".join(a) for a, _ in REFUSED_ON_RESUME])
+def test_issue19_item2_resume_refuses_overrides_that_change_what_is_learned(finished_run, tmp_path, args, message):
+    before = (finished_run / "config.yaml").read_text()
+    out = train(f"resume={finished_run}", *args, cwd=tmp_path, check=False)
+    assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
+    assert "start a new run" in out.stderr
+    assert (finished_run / "config.yaml").read_text() == before
+    assert (finished_run / "checkpoints" / "latest").read_text() == "step_000001000"
+
+
+def test_issue19_item2_resume_past_total_steps_is_refused(finished_run, tmp_path):
+    out = train(f"resume={finished_run}", "total_steps=800", cwd=tmp_path, check=False)
+    assert out.returncode == 2 and "past total_steps=800; pass total_steps >= 1000" in out.stderr
+
+
+START_UP_ERRORS = [
+    (["seed=-1"], "seed=-1 is invalid; it must be an integer >= 0"),
+    (["sac.actor_lr=nan"], "SACConfig.actor_lr=nan is invalid; it must be a finite number"),
+    (["reward.lr=inf"], "RewardConfig.lr=inf is invalid; it must be a finite number"),
+    (["td3.policy_noise=nan", "agent=td3"], "TD3Config.policy_noise=nan is invalid"),
+    (["warmup_steps=1500"], "warmup_steps=1500 must be below total_steps=1500"),
+    (["reward.update_every=2000"], "reward.update_every=2000 must be below total_steps=1500"),
+    (["device=cuda:7"], "device='cuda:7', but "),
+    (["device=tpu"], "device='tpu'; expected cpu or cuda[:N]"),
+]
+
+
+@pytest.mark.parametrize(("args", "message"), START_UP_ERRORS, ids=[" ".join(a) for a, _ in START_UP_ERRORS])
+def test_issue19_item8_bad_settings_are_refused_at_start_up_naming_the_field(tmp_path, args, message):
+    out = train(*SMOKE, "logger.wandb=disabled", *args, cwd=tmp_path, check=False)
+    assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
+    assert not (tmp_path / "outputs").exists() or not list((tmp_path / "outputs").rglob("checkpoints"))
 
 
 NO_ENV = "choose an env with +env=NAME; choices: ant, halfcheetah, hopper, humanoid, swimmer, walker2d"

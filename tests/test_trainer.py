@@ -284,6 +284,47 @@ def test_resume_round_trip_restores_every_piece_and_continues_identically(tmp_pa
     first.reward_learner.close(), second.reward_learner.close()
 
 
+def test_issue19_item10_evaluation_after_a_resume_equals_the_uninterrupted_runs(tmp_path):
+    """The eval env's reset noise is part of the checkpoint: the evaluations after a resume see the
+    start states that the uninterrupted run's see (the policy is restored too, so returns are equal)."""
+    import shutil
+
+    cfg = tiny_config()
+    first = Trainer(cfg, tmp_path / "a")
+    first.train()  # evaluations at 0, 500, 1000 moved its eval env's generator along
+    shutil.copytree(tmp_path / "a" / "checkpoints", tmp_path / "b" / "checkpoints")
+    second = Trainer(cfg, tmp_path / "b")
+    for _ in range(2):  # two more evaluations each: the same start states and returns
+        first._evaluate(), second._evaluate()
+        assert first._last_eval == second._last_eval
+    first.reward_learner.close(), second.reward_learner.close()
+
+
+def test_issue19_item9_a_failed_checkpoint_write_names_the_cause_and_keeps_the_previous_one(tmp_path):
+    import resource
+
+    from torchrl_sors.checkpoint import CheckpointError, load_checkpoint
+
+    trainer = Trainer(tiny_config(), tmp_path)
+    trainer.train()
+    root = tmp_path / "checkpoints"
+    assert latest_checkpoint(root).name == "step_000001000"
+    trainer.env_steps += 1
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (100_000, hard))  # a file-size limit, as a full disk fails a write
+    try:
+        with pytest.raises(
+            CheckpointError, match=r"could not write the checkpoint of step 1001 .* step_000001000 is kept"
+        ):
+            trainer.save()
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+    assert latest_checkpoint(root).name == "step_000001000"
+    assert load_checkpoint(latest_checkpoint(root))["env_steps"] == 1000
+    assert sorted(p.name for p in root.iterdir()) == ["latest", "step_000000500", "step_000001000"]  # no leftovers
+    trainer.reward_learner.close()
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_sors_trains_and_resumes_on_cuda(tmp_path):
     cfg = tiny_config(device="cuda")

@@ -8,6 +8,7 @@ import json
 import os
 import random
 import shutil
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +22,9 @@ __all__ = [
     "rng_state",
     "set_rng_state",
     "latest_checkpoint",
+    "load_latest_intact",
+    "env_rng_state",
+    "set_env_rng_state",
     "to_device",
     "truncate_logs",
 ]
@@ -75,13 +79,21 @@ def save_checkpoint(root: Path, step: int, state: dict[str, Any]) -> Path:
     root.mkdir(parents=True, exist_ok=True)
     tmp = root / f".tmp_step_{step:09d}"
     shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
-    with open(tmp / "state.pt", "wb") as f:
-        torch.save(state, f)
-        f.flush()
-        os.fsync(f.fileno())
-    (tmp / "meta.json").write_text(json.dumps({"format": FORMAT, "step": step}))
-    _fsync_dir(tmp)
+    try:
+        tmp.mkdir()
+        with open(tmp / "state.pt", "wb") as f:
+            torch.save(state, f)
+            f.flush()
+            os.fsync(f.fileno())
+        (tmp / "meta.json").write_text(json.dumps({"format": FORMAT, "step": step}))
+        _fsync_dir(tmp)
+    except (OSError, RuntimeError) as err:  # disk full, file-size limit: torch.save raises either
+        shutil.rmtree(tmp, ignore_errors=True)
+        kept = latest_checkpoint(root)
+        raise CheckpointError(
+            f"could not write the checkpoint of step {step} to {root} ({type(err).__name__}: {err}); "
+            + (f"the previous checkpoint {kept.name} is kept." if kept else "no earlier checkpoint exists.")
+        ) from None
     final = root / f"step_{step:09d}"
     shutil.rmtree(final, ignore_errors=True)
     os.replace(tmp, final)
@@ -100,6 +112,45 @@ def latest_checkpoint(root: Path) -> Path | None:
     if not pointer.is_file():
         return None
     return Path(root) / pointer.read_text().strip()
+
+
+def load_latest_intact(root: Path) -> tuple[Path, dict[str, Any]] | None:
+    """The newest checkpoint under ``root`` that loads, with its state; None where none was written.
+
+    ``root/latest`` is tried first, then the other kept checkpoints, newest first: a corrupt newest
+    checkpoint (a truncated copy, a failing disk) falls back to the previous one with a warning that
+    names what was skipped. Raises :class:`CheckpointError` when no kept checkpoint loads.
+    """
+    root = Path(root)
+    latest = latest_checkpoint(root)
+    candidates = [latest] if latest is not None else []
+    candidates += [p for p in sorted(root.glob("step_*"), reverse=True) if p != latest]
+    if not candidates:
+        return None
+    skipped = []
+    for path in candidates:
+        try:
+            state = load_checkpoint(path)
+        except CheckpointError as err:
+            skipped.append(str(err))
+            continue
+        if skipped:
+            warnings.warn(
+                f"skipped {len(skipped)} checkpoint(s): {' '.join(skipped)} Resuming from {path}.", stacklevel=2
+            )
+        return path, state
+    raise CheckpointError(f"no kept checkpoint in {root} loads: {' '.join(skipped)}")
+
+
+def env_rng_state(env) -> str:
+    """The random state of a TorchRL ``GymEnv``'s gymnasium env (its reset noise), as JSON text:
+    its generator's 128-bit integers do not fit a tensor, and a checkpoint holds no pickled objects."""
+    return json.dumps(env.base_env._env.unwrapped.np_random.bit_generator.state)
+
+
+def set_env_rng_state(env, state: str) -> None:
+    """Restores what :func:`env_rng_state` returned: the env's next resets draw what they would have."""
+    env.base_env._env.unwrapped.np_random.bit_generator.state = json.loads(state)
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:

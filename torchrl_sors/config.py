@@ -9,6 +9,7 @@ where the two differ (see ``../shared/reference/paper_results.md`` and the READM
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass, field
 from enum import Enum
@@ -32,6 +33,7 @@ __all__ = [
     "LoggerConfig",
     "TrainConfig",
     "apply_preset",
+    "check_device_available",
 ]
 
 
@@ -65,6 +67,14 @@ ALGOS = {
 class Preset(str, Enum):
     released = "released"  # the authors' public code, which produced the published curves
     paper = "paper"  # the paper's text
+
+
+def _finite(obj) -> None:
+    """Refuses a NaN or infinite float setting (``sac.actor_lr=nan``) before it reaches an optimiser."""
+    for name, value in vars(obj).items():
+        values = value if isinstance(value, (list, tuple)) else [value]
+        if any(isinstance(v, float) and not math.isfinite(v) for v in values):
+            raise ValueError(f"config: {type(obj).__name__}.{name}={value!r} is invalid; it must be a finite number.")
 
 
 def _positive(obj, *names: str, allow_zero: bool = False) -> None:
@@ -107,6 +117,7 @@ class SACConfig:
     impl: str = "compiled"
 
     def __post_init__(self):
+        _finite(self)
         if self.impl not in ("compiled", "fused", "torchrl"):
             raise ValueError(f"config: sac.impl={self.impl!r}; expected compiled, fused or torchrl.")
         _positive(self, "batch_size", "update_every", "updates_per_round", "actor_lr", "qvalue_lr", "alpha_lr")
@@ -123,11 +134,12 @@ class TD3Config:
     actor_lr: float = 1e-3
     qvalue_lr: float = 1e-3
     exploration_noise: float = 0.1  # std of the Gaussian added to collected actions, in half-ranges
-    policy_noise: float = 0.2  # target policy smoothing
-    noise_clip: float = 0.5
+    policy_noise: float = 0.2  # std of the target policy smoothing noise, in half-ranges (as the TD3 paper's code)
+    noise_clip: float = 0.5  # that noise is clipped at +-noise_clip half-ranges
     policy_delay: int = 2  # Q-updates per actor (and target) update
 
     def __post_init__(self):
+        _finite(self)
         _positive(self, "actor_lr", "qvalue_lr", "policy_delay")
         _positive(self, "exploration_noise", "policy_noise", "noise_clip", allow_zero=True)
 
@@ -164,6 +176,7 @@ class RewardConfig:
     rrd_lr: float = 3e-4
 
     def __post_init__(self):
+        _finite(self)
         self.source = None if self.source is None else RewardSource(self.source)
         _positive(self, "rrd_episodes", "rrd_subset_size", "rrd_lr")
         if isinstance(self.group_size, bool) or not isinstance(self.group_size, int) or self.group_size < 2:
@@ -204,7 +217,7 @@ class TrainConfig:
     seed: int = 0
     total_steps: int = 1_000_000
     warmup_steps: int = 2000
-    warmup_policy: str | None = None  # random | policy; None: from the preset (released: policy)
+    warmup_policy: str | None = None  # random | policy; None: from the preset (released: policy; TD3 always random)
     buffer_size: int | None = None  # None: total_steps (every step kept, as the paper)
     eval_interval: int = 10_000
     eval_episodes: int = 5
@@ -234,10 +247,21 @@ class TrainConfig:
             _positive(self, "num_threads")
         _positive(self, "buffer_size")
         _positive(self, "warmup_steps", allow_zero=True)
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"config: seed={self.seed!r} is invalid; it must be an integer >= 0.")
+        if self.warmup_steps >= self.total_steps:
+            raise ValueError(
+                f"config: warmup_steps={self.warmup_steps} must be below total_steps={self.total_steps}: "
+                "no update would run."
+            )
+        if self.reward.source == RewardSource.sors and self.reward.update_every >= self.total_steps:
+            raise ValueError(
+                f"config: reward.update_every={self.reward.update_every} must be below total_steps="
+                f"{self.total_steps}: SAC waits for the first reward update, so it would hardly train."
+            )
+        _check_device(self.device)
         if self.warmup_policy not in (None, "random", "policy"):
             raise ValueError(f"config: warmup_policy={self.warmup_policy!r}; expected random or policy.")
-        if not (self.device == "cpu" or self.device.startswith("cuda")):
-            raise ValueError(f"config: device={self.device!r}; expected cpu or cuda[:N].")
         if self.collection not in ("auto", "lean", "torchrl"):
             raise ValueError(f"config: collection={self.collection!r}; expected auto, lean or torchrl.")
         if self.collection == "lean" and (self.device != "cpu" or (self.env is not MISSING and self.env.num_envs != 1)):
@@ -252,6 +276,24 @@ class TrainConfig:
                 f"config: sac.update_every={self.sac.update_every} must be a multiple of "
                 f"env.num_envs={self.env.num_envs}."
             )
+
+
+def _check_device(device: str) -> None:
+    kind, _, index = device.partition(":")
+    if device != "cpu" and not (kind == "cuda" and (index == "" or index.isdigit())):
+        raise ValueError(f"config: device={device!r}; expected cpu or cuda[:N].")
+
+
+def check_device_available(device: str) -> None:
+    """Refuses a CUDA ``device`` this machine lacks, when a run starts (a saved config stays loadable)."""
+    kind, _, index = device.partition(":")
+    if kind == "cuda":
+        import torch
+
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if int(index or 0) >= count:
+            where = f"this machine has {count} CUDA device(s)" if count else "CUDA is not available here"
+            raise ValueError(f"config: device={device!r}, but {where}; use device=cpu.")
 
 
 def _resolve_algo(cfg: TrainConfig) -> None:
@@ -307,8 +349,8 @@ def apply_preset(cfg: TrainConfig) -> TrainConfig:
         cfg.reward.per_member_pairs = released
     if cfg.reward.discount is None:
         cfg.reward.discount = 1.0 if released else cfg.sac.gamma
-    if cfg.warmup_policy is None:
-        cfg.warmup_policy = "policy" if released else "random"
+    if cfg.warmup_policy is None:  # TD3's own recipe starts from uniform random actions, under both presets
+        cfg.warmup_policy = "policy" if released and cfg.agent != Agent.td3 else "random"
     if cfg.buffer_size is None:
         cfg.buffer_size = cfg.total_steps
     if cfg.reward.precision == "auto":  # recorded resolved in the run's config.yaml

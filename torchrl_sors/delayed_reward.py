@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.utils import NestedKey, expand_as_right
+from tensordict.utils import NestedKey, expand_as_right, unravel_key
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 from torchrl.envs.transforms.utils import _get_reset
@@ -21,6 +21,26 @@ def _check_delay(delay: int | None) -> int | None:
             "(1 leaves the reward unchanged) or None (pay only at the episode's end)."
         )
     return delay
+
+
+def _check_distinct(keys: dict[str, NestedKey]) -> None:
+    """Refuses two of the transform's keys naming one entry (one would overwrite the other)."""
+    seen: dict = {}
+    for name, key in keys.items():
+        flat = unravel_key(key)
+        if flat in seen:
+            other = seen[flat]
+            hint = (
+                "the delayed payments would overwrite the env's original per-step reward"
+                if {name, other} == {"reward_key", "dense_reward_key"}
+                else "one entry would overwrite the other"
+            )
+            raise ValueError(
+                f"DelayedReward: {name}={key!r} equals {other}={keys[other]!r}: {hint}. "
+                f"Give {name} a key of its own (reward_key, dense_reward_key, accumulator_key and "
+                "count_key must be four different entries)."
+            )
+        seen[flat] = name
 
 
 class DelayedReward(Transform):
@@ -43,6 +63,9 @@ class DelayedReward(Transform):
     always visible. Do not cut episodes from outside the env with
     ``Collector(max_frames_per_traj=...)``: that appends a step counter *outside* all env
     transforms, the truncation is invisible here and the last partial window is never paid.
+    Apply it once: a second ``DelayedReward`` (twice in a ``Compose``, or in a batched env's
+    per-env transforms and again outside it) is refused when its specs are built, as are keys that
+    collide (``dense_reward_key`` equal to ``reward_key`` would overwrite the env's reward).
 
     Args:
         delay (int or None): the payment period in steps. ``1`` leaves the reward unchanged;
@@ -78,6 +101,14 @@ class DelayedReward(Transform):
         accumulator_key: NestedKey = "delayed_reward_sum",
         count_key: NestedKey = "delayed_reward_steps",
     ):
+        _check_distinct(
+            {
+                "reward_key": reward_key,
+                "dense_reward_key": dense_reward_key,
+                "accumulator_key": accumulator_key,
+                "count_key": count_key,
+            }
+        )
         super().__init__(in_keys=[reward_key], out_keys=[reward_key])
         self.delay = _check_delay(delay)
         self.dense_reward_key = dense_reward_key
@@ -86,7 +117,31 @@ class DelayedReward(Transform):
 
     # ---- specs -------------------------------------------------------------------------------
     def _reward_leaf(self):
-        return self.parent.full_reward_spec[self.in_keys[0]]
+        reward_spec = self.parent.full_reward_spec
+        self._check_reward_key(reward_spec)
+        return reward_spec[self.in_keys[0]]
+
+    def _check_reward_key(self, reward_spec: Composite) -> None:
+        keys = list(reward_spec.keys(True, True))
+        if unravel_key(self.in_keys[0]) not in keys:
+            raise KeyError(
+                f"DelayedReward: reward_key={self.in_keys[0]!r} is not in the reward spec it receives; "
+                f"its reward keys are {keys}. Pass one of them as reward_key."
+            )
+
+    def _refuse_present(self, spec: Composite, names: tuple[str, ...], where: str) -> None:
+        """Refuses its output keys in the spec it receives: it would overwrite them (a second DelayedReward's)."""
+        present = set(spec.keys(True, True))
+        for name in names:
+            key = getattr(self, name)
+            if unravel_key(key) in present:
+                raise ValueError(
+                    f"DelayedReward: the {where} it receives already holds {name}={key!r}: the transform "
+                    "is applied twice (twice in a Compose, or in a batched env's per-env transforms and "
+                    "again outside it), or an earlier transform or the env writes that entry. Applied "
+                    "again it would delay the delayed reward and overwrite the kept one; apply "
+                    "DelayedReward once (or give it keys of its own)."
+                )
 
     def _state_specs(self) -> dict:
         leaf = self._reward_leaf()
@@ -96,11 +151,14 @@ class DelayedReward(Transform):
         }
 
     def transform_reward_spec(self, reward_spec):
+        self._check_reward_key(reward_spec)
+        self._refuse_present(reward_spec, ("dense_reward_key",), "reward spec")
         reward_spec[self.dense_reward_key] = reward_spec[self.in_keys[0]].clone()
         return reward_spec
 
     def transform_observation_spec(self, observation_spec):
         # Registered as observations so that step_mdp carries ("next", k) -> k between steps.
+        self._refuse_present(observation_spec, ("accumulator_key", "count_key"), "observation spec")
         for key, spec in self._state_specs().items():
             observation_spec[key] = spec
         return observation_spec
@@ -111,6 +169,7 @@ class DelayedReward(Transform):
         state_spec = input_spec["full_state_spec"]
         if state_spec is None:
             state_spec = Composite(shape=input_spec.shape, device=input_spec.device)
+        self._refuse_present(state_spec, ("accumulator_key", "count_key"), "state spec")
         for key, spec in self._state_specs().items():
             state_spec[key] = spec
         input_spec["full_state_spec"] = state_spec

@@ -69,7 +69,8 @@ class TD3Agent:
     """TorchRL's ``TD3Loss`` with two Q-nets, delayed actor and target updates, Adam and Polyak targets.
 
     TD3 (Fujimoto et al., 2018): clipped double-Q targets with target policy smoothing
-    (``policy_noise``, ``noise_clip``), the actor and the target nets updated every
+    (``policy_noise``, ``noise_clip``, like the exploration noise in half-ranges of each action
+    dimension), the actor and the target nets updated every
     ``policy_delay`` Q-updates, Gaussian exploration noise. The schedule, batch size, ``gamma`` and
     ``polyak`` are the run's ``sac.*`` (one schedule for both agents); ``td3.*`` holds the rest.
 
@@ -103,13 +104,20 @@ class TD3Agent:
         )
         with torch.no_grad():
             qvalue(self.actor(env.fake_tensordict().to(device)))  # initialise the lazy layers
+        # Target policy smoothing in half-ranges, as the exploration noise: the TD3 paper's 0.2 / 0.5
+        # are for actions in [-1, 1], and its code scales them by max_action. TorchRL's TD3Loss
+        # applies policy_noise and noise_clip in action units
+        # (``(randn_like(action) * policy_noise).clamp(-noise_clip, noise_clip)``); given as tensors
+        # with one entry per action dimension they broadcast over the action, so no subclass is
+        # needed. (On a [-1, 1] action space, Hopper's, these are the floats 0.2 and 0.5 unchanged.)
+        # tests/test_td3.py measures the noise from the loss's target actions.
         self.loss = TD3Loss(
             self.actor,
             qvalue,
             action_spec=spec,
             num_qvalue_nets=2,
-            policy_noise=cfg.policy_noise,
-            noise_clip=cfg.noise_clip,
+            policy_noise=cfg.policy_noise * net.half_range,
+            noise_clip=cfg.noise_clip * net.half_range,
             loss_function="l2",
         )
         self.loss.set_keys(reward=reward_key)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import signal
 import sys
+from enum import Enum
 from pathlib import Path
 
 import hydra
@@ -24,10 +25,18 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
-from torchrl_sors.checkpoint import CheckpointError
-from torchrl_sors.config import TrainConfig, apply_preset, available_cores, default_threads, register_configs, run_label
+from torchrl_sors.checkpoint import CheckpointError, latest_checkpoint
+from torchrl_sors.config import (
+    TrainConfig,
+    apply_preset,
+    available_cores,
+    check_device_available,
+    default_threads,
+    register_configs,
+    run_label,
+)
 
-CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+CONF_DIR = str(Path(__file__).resolve().parent / "conf")  # shipped in the wheel (package data)
 ENV_CHOICES = sorted(p.stem for p in (Path(CONF_DIR) / "env").glob("*.yaml"))
 
 register_configs()
@@ -52,7 +61,23 @@ def _run_name(sep: str, *, _root_) -> str:
     return sep.join([env, run_label(_root_), f"seed{_root_.seed}"])
 
 
+def _run_dir(default: str, *, _root_) -> str:
+    """Hydra's run directory: the run itself on ``resume=RUN_DIR`` (no stray new directory), else ``default``."""
+    return str(_root_.resume) if _root_.resume else default
+
+
+def _output_subdir(default: str, *, _root_) -> str | None:
+    """Hydra's ``.hydra/`` record of the composed config: kept from the run's start, not overwritten on resume."""
+    return None if _root_.resume else default
+
+
 OmegaConf.register_new_resolver("sors_run_name", _run_name)
+OmegaConf.register_new_resolver("sors_run_dir", _run_dir)
+OmegaConf.register_new_resolver("sors_output_subdir", _output_subdir)
+
+#: What a resume may change: how long it trains, and resources, logging, evaluation and checkpoints.
+#: Everything else decides what is learned, and a resume refuses to change it.
+RESUMABLE = ("total_steps", "num_threads", "eval_interval", "eval_episodes", "checkpoint_interval", "logger")
 
 
 def _fail(message: str, code: int = 2) -> None:
@@ -67,7 +92,8 @@ def resolve_config(cfg: DictConfig) -> tuple[TrainConfig, Path]:
         saved = run_dir / "config.yaml"
         if not saved.is_file():
             _fail(f"resume={cfg.resume!r}: no config.yaml there; expected a run directory of this trainer.")
-        cfg = OmegaConf.merge(OmegaConf.structured(TrainConfig), OmegaConf.load(saved))
+        saved_cfg = OmegaConf.merge(OmegaConf.structured(TrainConfig), OmegaConf.load(saved))
+        cfg = _resumed_config(saved_cfg, cfg, HydraConfig.get())
         cfg.resume = str(run_dir)
     else:
         if _env_missing(cfg):
@@ -75,11 +101,87 @@ def resolve_config(cfg: DictConfig) -> tuple[TrainConfig, Path]:
         run_dir = Path(HydraConfig.get().runtime.output_dir)
     try:
         train_cfg = apply_preset(OmegaConf.to_object(cfg))
+        check_device_available(train_cfg.device)
     except ValueError as err:
         _fail(str(err))
     if train_cfg.num_threads is None:
         train_cfg.num_threads = default_threads(train_cfg, jobs=_parallel_jobs(HydraConfig.get()))
     return train_cfg, run_dir
+
+
+def _override_keys(hydra_cfg: DictConfig) -> list[str]:
+    """The config keys the command line set: each ``key=value``, and every key of each chosen group
+    option (``+env=walker2d``: ``env.name``, ``env.id``, ...; ``+experiment=smoke``: its keys)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    keys = []
+    for override in OverridesParser.create().parse_overrides(list(hydra_cfg.overrides.task)):
+        key = override.key_or_group
+        if key == "resume" or key.startswith("hydra"):
+            continue
+        if key not in hydra_cfg.runtime.choices:  # a plain key
+            keys.append(key)
+            continue
+        option = Path(CONF_DIR) / key / f"{override.value()}.yaml"
+        header = option.read_text().split("\n", 1)[0] if option.is_file() else ""
+        package = header.removeprefix("# @package").strip() if header.startswith("# @package") else key
+        prefix = "" if package == "_global_" else f"{package}."
+        flat = _flatten(OmegaConf.to_container(OmegaConf.load(option))) if option.is_file() else {}
+        keys += [f"{prefix}{k}" for k in flat] or [key]
+    return keys
+
+
+def _flatten(tree: dict, prefix: str = "") -> dict:
+    """``{"a": {"b": 1}}`` as ``{"a.b": 1}``."""
+    flat = {}
+    for name, value in tree.items():
+        if isinstance(value, dict) and value:
+            flat.update(_flatten(value, f"{prefix}{name}."))
+        else:
+            flat[f"{prefix}{name}"] = value
+    return flat
+
+
+def _resumed_config(saved: DictConfig, given: DictConfig, hydra_cfg: DictConfig) -> DictConfig:
+    """The saved run config with the command line's resumable overrides applied (``RESUMABLE``).
+
+    An override of anything else is refused, naming it, unless it repeats the saved value: a
+    resumed run must go on learning what it learned (env, reward, agent, networks, schedule)."""
+    changed = []
+    for key in dict.fromkeys(_override_keys(hydra_cfg)):
+        value = OmegaConf.select(given, key, default=None, throw_on_missing=False)
+        value = OmegaConf.to_container(value, resolve=True) if OmegaConf.is_config(value) else value
+        if key.split(".")[0] in RESUMABLE:
+            OmegaConf.update(saved, key, value, merge=False)
+            continue
+        old = OmegaConf.select(saved, key, default=None, throw_on_missing=False)
+        old = OmegaConf.to_container(old, resolve=True) if OmegaConf.is_config(old) else old
+        if _plain(value) != _plain(old):
+            changed.append(f"{key} (the run has {_plain(old)!r}, the command line {_plain(value)!r})")
+    if changed:
+        _fail(
+            f"resume={given.resume!r} cannot change what the run learns: {'; '.join(changed)}. A resume may "
+            f"change only {', '.join(k + ('.*' if k == 'logger' else '') for k in RESUMABLE)}; "
+            "start a new run for the rest."
+        )
+    if saved.buffer_size < saved.total_steps:
+        print(
+            f"torchrl_sors.train: note: total_steps={saved.total_steps} exceeds the run's buffer_size="
+            f"{saved.buffer_size}: from then on the newest {saved.buffer_size} steps are kept.",
+            file=sys.stderr,
+        )
+    return saved
+
+
+def _plain(value):
+    """Enums as their values, for comparing the composed config with the saved one."""
+    if isinstance(value, Enum):
+        return value.value
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    return value
 
 
 def _parallel_jobs(hydra_cfg: DictConfig) -> int:
@@ -122,7 +224,11 @@ def main(cfg: DictConfig) -> None:
     try:
         metrics = trainer.train()
     except NonFiniteError as err:
-        _fail(f"{err}. The last good checkpoint is kept in {run_dir / 'checkpoints'}.", code=3)
+        kept = latest_checkpoint(run_dir / "checkpoints")
+        where = f"The last good checkpoint is {kept}." if kept else "No checkpoint was written yet."
+        _fail(f"{err}. {where}", code=3)
+    except CheckpointError as err:  # a checkpoint could not be written (disk full, file-size limit)
+        _fail(str(err), code=1)
     if trainer.stop_signal is not None:
         print(f"stopped by signal {trainer.stop_signal} at env step {trainer.env_steps}; resume with resume={run_dir}")
         sys.exit(128 + trainer.stop_signal)

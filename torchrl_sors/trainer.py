@@ -29,16 +29,25 @@ from tqdm import tqdm
 from torchrl_sors.agent import TanhNormalSampler, make_sac
 from torchrl_sors.checkpoint import (
     CheckpointError,
-    latest_checkpoint,
-    load_checkpoint,
+    env_rng_state,
+    load_latest_intact,
     rng_state,
     save_checkpoint,
+    set_env_rng_state,
     set_rng_state,
     to_device,
     truncate_logs,
 )
 from torchrl_sors.compiled_sac import METRICS, CompiledSACUpdate
-from torchrl_sors.config import ALGOS, Agent, RewardSource, TrainConfig, default_threads, run_label
+from torchrl_sors.config import (
+    ALGOS,
+    Agent,
+    RewardSource,
+    TrainConfig,
+    check_device_available,
+    default_threads,
+    run_label,
+)
 from torchrl_sors.envs import make_env
 from torchrl_sors.heap import keep_freed_memory
 from torchrl_sors.ircr import EpisodeStepSampler, GuidanceReward
@@ -88,6 +97,7 @@ class Trainer:
     """
 
     def __init__(self, cfg: TrainConfig, run_dir: Path):
+        check_device_available(cfg.device)
         self.cfg, self.run_dir = cfg, Path(run_dir)
         self.source = cfg.reward.source
         self.sors, self.rrd, self.ircr = (
@@ -151,9 +161,14 @@ class Trainer:
         self._train_returns: list[tuple[float, float]] = []
         self._metrics: dict[str, float] = {}  # latest update metrics, logged every log_interval
         self._last_eval: dict[str, float] = {}
-        checkpoint = latest_checkpoint(self.run_dir / "checkpoints")
-        if checkpoint is not None:
-            self.load_state(load_checkpoint(checkpoint))
+        found = load_latest_intact(self.run_dir / "checkpoints")  # a corrupt newest one falls back, warned
+        if found is not None:
+            self.load_state(found[1])
+            if self.env_steps > cfg.total_steps:
+                raise CheckpointError(
+                    f"the checkpoint {found[0].name} is at env step {self.env_steps}, past total_steps="
+                    f"{cfg.total_steps}; pass total_steps >= {self.env_steps} to continue the run."
+                )
         self._first_sac_update = self.sac_updates  # this session's first update compiles: timed apart
         self.loggers = self._make_loggers()
 
@@ -458,6 +473,7 @@ class Trainer:
             "wall": self._wall(),
             "replay_buffer": self.sac_rb.state_dict(),
             "rng": rng_state(),
+            "eval_env_rng": env_rng_state(self.eval_env),  # evaluation after a resume as without one
         }
         if self.td3 is not None:
             state["td3"] = self.td3.state_dict()
@@ -512,6 +528,8 @@ class Trainer:
             index.drop_open_episodes()  # the envs restart: their unfinished episodes never end
         set_rng_state(state["rng"])
         self.env.set_seed(self.cfg.seed + self.env_steps)
+        if "eval_env_rng" in state:  # older checkpoints: the eval env starts from its seed
+            set_env_rng_state(self.eval_env, state["eval_env_rng"])
 
     def save(self) -> Path:
         return save_checkpoint(self.run_dir / "checkpoints", self.env_steps, self.state_dict())

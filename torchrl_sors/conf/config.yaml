@@ -8,8 +8,9 @@ defaults:
   - _self_
 
 hydra:
-  run:
-    dir: outputs/${sors_run_name:/}_${now:%Y-%m-%d_%H-%M-%S}
+  run:  # resume=RUN_DIR: the run's own directory, and its .hydra/ record kept as written at its start
+    dir: ${sors_run_dir:outputs/${sors_run_name:/}_${now:%Y-%m-%d_%H-%M-%S}}
+  output_subdir: ${sors_output_subdir:.hydra}
   sweep:
     dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}_${sors_run_name:_}  # the job number: sweeps over other keys never share a dir
