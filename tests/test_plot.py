@@ -204,3 +204,24 @@ def test_main_bad_option(multirun, tmp_path, capsys, option, value):
         main([str(multirun), "--out", str(tmp_path / "f.png"), option, value])
     assert exc.value.code == 2
     assert value in capsys.readouterr().err
+
+
+def test_issue19_item11_details_show_rrd_runs_kendall_tau_and_learned_scale(tmp_path):
+    """An RRD run logs no pair accuracy (RRD fits single episodes) but does log Kendall tau and the
+    learned reward's scale: --details shows them instead of "-"."""
+    run_dir = tmp_path / "rrd0"
+    write_run(run_dir, "hopper", "sors", 0, [(1000, 1.0)])
+    (run_dir / "config.yaml").write_text(  # what a `reward=rrd agent=sac` run saves
+        "env:\n  name: hopper\nalgo: null\nagent: sac\nseed: 0\nreward:\n  source: rrd\n"
+    )
+    # the reward CSVs a smoke `reward=rrd agent=sac` run writes (no reward/accuracy.csv)
+    for name, values in {
+        "reward/kendall_tau": [0.1, 0.5, 0.3],
+        "reward/learned_mean": [2.0, 0.5],
+        "reward/learned_std": [1.0, 0.25],
+        "reward/loss_rrd": [3.0, 1.0],
+        "time/wall": [120.0],
+    }.items():
+        _scalars(run_dir, name, values)
+    lines = diagnostics(load_runs([tmp_path])).splitlines()
+    assert lines[2:] == ["| hopper | RRD + SAC | 0 | 2.0 | - | 0.300 (0.100) | 0.500 / 0.250 |"]

@@ -97,6 +97,9 @@ def make_sac(env: EnvBase, cfg: SACConfig, *, reward_key: str, device: str = "cp
     )
     loss.set_keys(reward=reward_key)
     loss.make_value_estimator(gamma=cfg.gamma)
+    # The updater is associated with the loss before anything reads its target parameters (as
+    # FusedSACLoss does below): TorchRL warns "No target network updater" on a read before that.
+    target_updater = SoftUpdate(loss, eps=cfg.polyak)
     update_loss = loss
     if cfg.impl in ("fused", "compiled"):  # compiled: the trainer wraps it in a CompiledSACUpdate
         update_loss = FusedSACLoss(loss, actor_net, reward_key=reward_key, gamma=cfg.gamma, action_spec=action_spec)
@@ -114,4 +117,4 @@ def make_sac(env: EnvBase, cfg: SACConfig, *, reward_key: str, device: str = "cp
         ],
         fused=True,
     )
-    return actor, loss, update_loss, optimizer, SoftUpdate(loss, eps=cfg.polyak)
+    return actor, loss, update_loss, optimizer, target_updater

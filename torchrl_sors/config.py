@@ -195,15 +195,49 @@ class RewardConfig:
 
 @dataclass
 class LoggerConfig:
-    wandb: str = "offline"  # offline | online | disabled
+    # TorchRL's loggers (``torchrl.record.loggers.get_logger`` types) the run logs to. csv is always
+    # on (added if not listed): logs/scalars is the record plot reads. tensorboard writes
+    # RUN_DIR/tensorboard/, mlflow RUN_DIR/mlflow.db; each needs its package installed.
+    backends: list[str] = field(default_factory=lambda: ["csv", "wandb"])
+    wandb: str = "offline"  # the wandb backend's mode: offline | online | disabled (off even if listed)
     project: str = "torchrl_sors"
     log_interval: int = 1000  # env steps between training-metric rows
     progress: bool = True  # tqdm bar
 
+    BACKENDS = {"csv": None, "wandb": "wandb", "tensorboard": "tensorboard", "mlflow": "mlflow"}  # -> package
+
     def __post_init__(self):
+        import importlib.util
+
         if self.wandb not in ("offline", "online", "disabled"):
             raise ValueError(f"config: logger.wandb={self.wandb!r}; expected offline, online or disabled.")
+        if isinstance(self.backends, str):
+            raise ValueError(f"config: logger.backends={self.backends!r}; expected a list, e.g. [csv,tensorboard].")
+        given = list(self.backends)
+        unknown = [b for b in given if b not in self.BACKENDS]
+        if unknown:
+            raise ValueError(
+                f"config: logger.backends={given!r}: unknown backend {unknown[0]!r}; "
+                f"expected a list of {', '.join(self.BACKENDS)} (TorchRL's loggers)."
+            )
+        self.backends = list(dict.fromkeys(["csv", *given]))  # csv first, each once
+        if self.wandb == "online" and "wandb" not in self.backends:
+            raise ValueError(
+                f"config: logger.wandb=online but logger.backends={given!r} lacks wandb; add it to logger.backends."
+            )
+        for backend in self.active_backends:
+            package = self.BACKENDS[backend]
+            if package is not None and importlib.util.find_spec(package) is None:
+                raise ValueError(
+                    f"config: logger.backends={given!r} has {backend!r}, but the {package} package is not "
+                    f"installed; pip install {package}, or drop {backend} from logger.backends."
+                )
         _positive(self, "log_interval")
+
+    @property
+    def active_backends(self) -> list[str]:
+        """The backends the run logs to: ``backends`` less wandb where ``wandb=disabled``."""
+        return [b for b in self.backends if not (b == "wandb" and self.wandb == "disabled")]
 
 
 @dataclass

@@ -14,8 +14,9 @@ seed's curve first (``s_0 = x_0``, ``s_t = ALPHA * s_{t-1} + (1 - ALPHA) * x_t``
 printed) gives the unsmoothed mean +- std (n seeds) at each ``--steps`` value, using each seed's last evaluation
 at or before that step ("n/a" if some seed has none); by default, at each group's last shared step. ``--paper``
 adds a second table: SORS and SAC (delayed, dense) beside the paper's values, with the ratio SORS / SAC-delayed.
-``--details`` adds each seed's value at ``--steps`` and, per run that learned a reward, its diagnostics over the
-run (pair accuracy, Kendall tau, the learned reward's scale) and its wall time, read from the same ``logs/scalars``.
+``--details`` adds each seed's value at ``--steps`` and, per run that learned a reward (SORS or RRD), its diagnostics
+over the run (pair accuracy, SORS only; Kendall tau; the learned reward's scale) and its wall time, read from the
+same ``logs/scalars``.
 """
 
 from __future__ import annotations
@@ -222,11 +223,12 @@ def _scalar(run: Run, name: str) -> np.ndarray:
 
 
 def diagnostics(runs) -> str:
-    """Markdown table, one row per run: its wall time (``time/wall``, minutes) and, for a run that
-    learned a reward (it logged ``reward/accuracy``; "-" otherwise), the pair accuracy (each reward
-    round's mean over its pairs) averaged over the run and its minimum, the Kendall tau of learned
-    against true episode returns (median and minimum over the run) and the learned reward's per-step
-    mean and std at the last log."""
+    """Markdown table, one row per run: its wall time (``time/wall``, minutes), the pair accuracy
+    (each reward round's mean over its pairs) averaged over the run and its minimum, the Kendall tau
+    of learned against true episode returns (median and minimum over the run) and the learned
+    reward's per-step mean and std at the last log. A cell is "-" where the run logged no such
+    quantity: runs without a learned reward (SAC, IRCR) have none, RRD runs have no pair accuracy
+    (RRD learns from single episodes, not pairs) but do log Kendall tau and the learned scale."""
     lines = [
         "| env | algo | seed | wall (min) | pair accuracy, mean (min) | Kendall tau, median (min) "
         "| learned reward mean / std, last |",
@@ -244,15 +246,12 @@ def diagnostics(runs) -> str:
                     "reward/learned_std",
                 )
             )
-            cells = [f"{wall[-1] / 60:.1f}" if len(wall) else "n/a"]
-            if len(acc):
-                cells += [
-                    f"{acc.mean():.3f} ({acc.min():.3f})",
-                    f"{np.median(tau):.3f} ({tau.min():.3f})" if len(tau) else "n/a",
-                    f"{mean[-1]:.3f} / {std[-1]:.3f}" if len(mean) and len(std) else "n/a",
-                ]
-            else:
-                cells += ["-"] * 3
+            cells = [
+                f"{wall[-1] / 60:.1f}" if len(wall) else "n/a",
+                f"{acc.mean():.3f} ({acc.min():.3f})" if len(acc) else "-",
+                f"{np.median(tau):.3f} ({tau.min():.3f})" if len(tau) else "-",
+                f"{mean[-1]:.3f} / {std[-1]:.3f}" if len(mean) and len(std) else "-",
+            ]
             lines.append(f"| {env} | {LABELS.get(algo, algo)} | {run.seed} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

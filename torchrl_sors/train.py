@@ -9,6 +9,7 @@ Examples::
     python -m torchrl_sors.train +env=hopper +experiment=quick       # about ten minutes
     python -m torchrl_sors.train +env=hopper env.delay=null          # episodic reward
     python -m torchrl_sors.train resume=outputs/hopper/sors/seed0_...  # continue a run
+    python -m torchrl_sors.train resume=outputs/hopper/sors/seed0_... total_steps=2000000  # extend it
     python -m torchrl_sors.train -m seed=0,1,2 algo=sors,sac +env=hopper   # joblib sweep
     python -m torchrl_sors.train +env=hopper reward=rrd agent=sac   # RRD's reward, SAC
 """

@@ -23,7 +23,7 @@ from torchrl._utils import timeit
 from torchrl.collectors import AsyncCollector, Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import ExplorationType, set_exploration_type
-from torchrl.record.loggers import CSVLogger
+from torchrl.record.loggers import MLFlowLogger, TensorboardLogger, WandbLogger, get_logger
 from tqdm import tqdm
 
 from torchrl_sors.agent import TanhNormalSampler, make_sac
@@ -226,6 +226,9 @@ class Trainer:
         if not cfg.async_collection and self._lean_collection():
             return LeanCollector(self.env, self.collect_policy, **kwargs)  # Collector's batches, ~3x cheaper
         kwargs["exploration_type"] = ExplorationType.RANDOM
+        # TorchRL 0.15 warns (FutureWarning) on every Collector that the env lacks an InitTracker,
+        # which only recurrent policies need; False keeps the env as it is and the warning away.
+        kwargs["auto_register_policy_transforms"] = False
         if not cfg.async_collection:
             return Collector(self.env, self.collect_policy, **kwargs)
         # The env steps in a worker process (another core) while the updates run here, so each
@@ -433,30 +436,53 @@ class Trainer:
             logger.log_metrics(metrics, step=self.env_steps)
 
     def _make_loggers(self) -> list:
+        """TorchRL's loggers named by ``logger.backends`` (csv always), all appending to this run's
+        directory; a resumed run drops (CSV) or hides (TensorBoard) what was logged after its checkpoint."""
         truncate_logs(self.run_dir / "logs" / "scalars", self.env_steps)  # resumed: drop rows after it
-        loggers = [CSVLogger("logs", log_dir=str(self.run_dir))]
-        mode = self.cfg.logger.wandb
-        if mode != "disabled":
-            from torchrl.record.loggers.wandb import WandbLogger
+        cfg, run_dir = self.cfg.logger, str(self.run_dir)
+        loggers = []
+        for backend in cfg.active_backends:
+            if backend == "csv":  # RUN_DIR/logs/scalars/<group>/<name>.csv, appended to on resume
+                loggers.append(get_logger("csv", run_dir, "logs"))
+            elif backend == "wandb":  # resumes its run by id (kept in the checkpoint)
+                wandb_kwargs = {
+                    "offline": cfg.wandb == "offline",
+                    "id": self.wandb_id,
+                    "project": cfg.project,
+                    "log_env_packages": False,
+                    "config": OmegaConf.to_container(OmegaConf.structured(self.cfg), resolve=True),
+                }
+                loggers.append(get_logger("wandb", run_dir, self.run_dir.name, wandb_kwargs=wandb_kwargs))
+            elif backend == "tensorboard":  # RUN_DIR/tensorboard/: one event file per session
+                logger = get_logger("tensorboard", run_dir, "tensorboard")
+                if self.env_steps:  # resumed: what SummaryWriter(purge_step=...) writes, which
+                    # TorchRL's logger does not pass: a session start after the checkpoint step,
+                    # from which TensorBoard's readers drop the events of earlier sessions
+                    from tensorboard.compat.proto.event_pb2 import Event, SessionLog
 
-            loggers.append(
-                WandbLogger(
-                    self.run_dir.name,
-                    offline=mode == "offline",
-                    save_dir=str(self.run_dir),
-                    id=self.wandb_id,
-                    project=self.cfg.logger.project,
-                    log_env_packages=False,
-                    resume="allow",
-                    config=OmegaConf.to_container(OmegaConf.structured(self.cfg), resolve=True),
-                )
-            )
+                    start = SessionLog(status=SessionLog.START)
+                    logger.experiment.file_writer.add_event(Event(step=self.env_steps + 1, session_log=start))
+                loggers.append(logger)
+            elif backend == "mlflow":
+                # Built directly, not through get_logger: get_logger points MLflow at a file store,
+                # which MLflow >= 3.10 no longer supports (TorchRL's MLFlowLogger docs); a SQLite
+                # store in the run directory works offline. A resumed run starts a new MLflow run
+                # in the same experiment.
+                db = self.run_dir.resolve() / "mlflow.db"
+                artifacts = (self.run_dir.resolve() / "mlflow_artifacts").as_uri()
+                loggers.append(MLFlowLogger(cfg.project, f"sqlite:///{db}", artifact_location=artifacts))
         return loggers
 
     def _close_loggers(self) -> None:
         for logger in self.loggers:
-            if type(logger).__name__ == "WandbLogger":
+            if isinstance(logger, WandbLogger):
                 logger.experiment.finish()
+            elif isinstance(logger, TensorboardLogger):
+                logger.experiment.close()  # flushes the event file
+            elif isinstance(logger, MLFlowLogger):
+                import mlflow
+
+                mlflow.end_run()
 
     # ---- checkpoints ---------------------------------------------------------------------------
     def state_dict(self) -> dict:

@@ -16,3 +16,9 @@ hydra:
     subdir: ${hydra.job.num}_${sors_run_name:_}  # the job number: sweeps over other keys never share a dir
   job:
     chdir: false
+  # Hydra's default job logging opens RUN_DIR/train.log at start-up; nothing here logs through
+  # Python's root logger, so it stayed empty in every run. Opened on the first record instead.
+  job_logging:
+    handlers:
+      file:
+        delay: true
