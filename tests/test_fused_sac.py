@@ -34,8 +34,9 @@ def test_fused_losses_and_gradients_equal_sacloss(env_id):
     got, got_grads = losses_and_grads(fused)
     for k in KEYS:
         torch.testing.assert_close(got[k], ref[k], rtol=1e-5, atol=1e-6)
-    for a, b in zip(got_grads, ref_grads):
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+    for a, b in zip(got_grads, ref_grads):  # float summation order: on an AMD EPYC (AVX2) one of
+        # Humanoid's 46,720 first-layer gradients differs by 3.2e-6 from SACLoss's; none by 1e-5
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
 
 
 def test_compiled_fused_losses_and_gradients_equal_sacloss():
