@@ -1,7 +1,8 @@
 """Milliseconds per reward SGD step at the paper's size: 10 pairs x 2 episodes x 1000 steps x 4 members.
 
     python benchmarks/reward_update.py [--threads 1] [--repeats 10] [--in-features 23] [--chunk-sizes 256 1024]
-                                       [--heap keep|default]
+                                       [--heap keep|default] [--kernels autograd onednn chunked]
+                                       [--check-inputs on|off|both] [--discount 1.0]
 
 Each member gets its own 10 pairs (the released code), so one step runs every member over 20,000
 steps: 80,000 (s, a) rows through the ensemble, forward and backward, then AdamW. Prints one line per
@@ -9,11 +10,15 @@ steps: 80,000 (s, a) rows through the ensemble, forward and backward, then AdamW
 whole-batch oneDNN path (`reward.kernel=onednn`, what `auto` picks on CPU) and the chunked path at each
 chunk size (`reward.kernel=chunked`). `in_features` defaults to HalfCheetah-v5's 17 + 6. `--heap keep`
 (default, as the trainer's `keep_freed_memory=true`) keeps freed memory mapped; `default` is glibc's.
+`--check-inputs both` times each path with and without `PreferenceLoss`'s input checks (ids without
+gaps, one label and member per pair, contiguous episodes with `--discount` < 1), their steps
+interleaved, and prints both medians and their ratio.
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import time
 
 import torch
@@ -38,19 +43,34 @@ def make_sample(in_features: int, *, num_pairs=10, members=4, length=1000) -> Te
     )
 
 
-def time_step(loss_fn, optim, sample, repeats: int) -> float:
-    def step():
-        out = loss_fn(sample)
-        optim.zero_grad()
-        out["loss_preference"].backward()
-        optim.step()
+def _step(loss_fn, optim, sample):
+    out = loss_fn(sample)
+    optim.zero_grad()
+    out["loss_preference"].backward()
+    optim.step()
 
+
+def time_step(loss_fn, optim, sample, repeats: int) -> float:
     for _ in range(2):  # warm-up
-        step()
+        _step(loss_fn, optim, sample)
     t0 = time.perf_counter()
     for _ in range(repeats):
-        step()
+        _step(loss_fn, optim, sample)
     return (time.perf_counter() - t0) / repeats * 1000
+
+
+def time_interleaved(runs, sample, repeats: int) -> list[float]:
+    """Median ms per step of each (loss_fn, optim) in `runs`, their steps taken in turn."""
+    for loss_fn, optim in runs:
+        for _ in range(2):  # warm-up
+            _step(loss_fn, optim, sample)
+    times = [[] for _ in runs]
+    for _ in range(repeats):
+        for (loss_fn, optim), out in zip(runs, times):
+            t0 = time.perf_counter()
+            _step(loss_fn, optim, sample)
+            out.append(time.perf_counter() - t0)
+    return [statistics.median(t) * 1000 for t in times]
 
 
 def main() -> None:
@@ -61,6 +81,11 @@ def main() -> None:
     parser.add_argument("--episode-steps", type=int, default=1000)
     parser.add_argument("--chunk-sizes", type=int, nargs="*", default=[256, 1024], help="chunked paths to time")
     parser.add_argument("--heap", choices=["keep", "default"], default="keep")
+    parser.add_argument("--kernels", nargs="*", default=["autograd", "onednn", "chunked"], help="paths to time")
+    parser.add_argument("--presets", nargs="*", default=["released", "paper"])
+    parser.add_argument("--precisions", nargs="*", default=["fp32", "bf16"])
+    parser.add_argument("--check-inputs", choices=["on", "off", "both"], default="on")
+    parser.add_argument("--discount", type=float, default=1.0)
     args = parser.parse_args()
     if args.heap == "keep":
         keep_freed_memory()
@@ -69,21 +94,34 @@ def main() -> None:
     torch.manual_seed(0)
     sample = make_sample(args.in_features, length=args.episode_steps)
     rows = f"rows={sample.numel()} (4 members x 20 episodes x {args.episode_steps} steps)"
-    print(f"threads={args.threads} heap={args.heap} {rows}")
+    print(f"threads={args.threads} heap={args.heap} {rows} discount={args.discount} check_inputs={args.check_inputs}")
     paths = [
-        ("autograd", 1),
-        *([("onednn", 1)] if onednn_available() else []),
-        *[("chunked", c) for c in args.chunk_sizes],
+        *([("autograd", 1)] if "autograd" in args.kernels else []),
+        *([("onednn", 1)] if onednn_available() and "onednn" in args.kernels else []),
+        *[("chunked", c) for c in args.chunk_sizes if "chunked" in args.kernels],
     ]
-    for preset in ("released", "paper"):
+    checks = {"on": [True], "off": [False], "both": [True, False]}[args.check_inputs]
+    for preset in args.presets:
         for kernel, chunk_size in paths:
-            for precision in ("fp32", "bf16"):
-                net = RewardEnsemble(args.in_features, preset=preset)
-                loss_fn = PreferenceLoss(net, precision=precision, kernel=kernel, chunk_size=chunk_size)
-                optim = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-5)
-                ms = time_step(loss_fn, optim, sample, args.repeats)
+            for precision in args.precisions:
+                runs = []
+                for check in checks:
+                    torch.manual_seed(0)
+                    net = RewardEnsemble(args.in_features, preset=preset)
+                    options = {"kernel": kernel, "chunk_size": chunk_size, "discount": args.discount}
+                    loss_fn = PreferenceLoss(net, precision=precision, check_inputs=check, **options)
+                    runs.append((loss_fn, torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-5)))
                 path = f"chunk_size={chunk_size}" if kernel == "chunked" else kernel
-                print(f"preset={preset:8s} {path:15s} precision={precision}: {ms:7.1f} ms per reward SGD step")
+                name = f"preset={preset:8s} {path:15s} precision={precision}"
+                if len(runs) == 1:
+                    ms = time_step(*runs[0], sample, args.repeats)
+                    print(f"{name}: {ms:7.1f} ms per reward SGD step")
+                else:
+                    on, off = time_interleaved(runs, sample, args.repeats)
+                    print(
+                        f"{name}: checks on {on:7.2f} ms, off {off:7.2f} ms per reward SGD step (medians), "
+                        f"ratio {on / off:.4f}"
+                    )
 
 
 if __name__ == "__main__":

@@ -311,3 +311,34 @@ def test_groups_of_4_learn_to_rank_held_out_hopper_episodes():
         f"{out['accuracy'].item():.3f}"
     )
     assert after >= bar, (length_order, before, after)
+
+
+# ---- issue 19 ------------------------------------------------------------------------------------------
+
+
+def test_issue19_item6_group_samples_with_gaps_mixed_members_or_interleaving_are_refused():
+    net = RewardEnsemble(5, num_members=2)
+    loss_fn = PreferenceLoss(net, group_size=3)
+    gap = group_batch()[group_batch()["episode_id"] != 1]  # group 0 without its episode 1
+    with pytest.raises(ValueError, match=r"episode\(s\) \[1\] of 0\.\.5 have no step.*each group"):
+        loss_fn(gap)
+    mixed = group_batch(member_id=torch.tensor([0, 0, 0, 0, 1, 0, 1, 1, 1, 1]))  # a step of group 0 -> member 1
+    with pytest.raises(ValueError, match=r"'member_id' differs between the steps of group\(s\) \[0\]"):
+        loss_fn(mixed)
+    interleaved = group_batch()[torch.tensor([0, 2, 1, 3, 4, 5, 6, 7, 8, 9])]  # episode 0 around episode 1
+    with pytest.raises(ValueError, match=r"episode\(s\) \[0\] of 'episode_id' are split"):
+        PreferenceLoss(net, group_size=3, discount=0.9)(interleaved)
+    loss_fn(interleaved)  # undiscounted: accepted
+
+
+def test_issue19_item6_group_sampler_refuses_a_nan_return_naming_the_episode():
+    sampler = TrajectoryGroupSampler(num_groups=2, group_size=3)
+    rb, _ = episodes_storage(sampler, max_size=100, num_episodes=5)
+    steps = rb.storage[: len(rb.storage)].clone()  # episodes 0..4 and an open one
+    steps["next", "reward"][(steps["ep"] == 2).nonzero()[-1]] = float("nan")  # the last of episode 2's 4 steps
+    bad = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(100), sampler=TrajectoryGroupSampler(num_groups=2, group_size=3)
+    )
+    bad.extend(steps)
+    with pytest.raises(ValueError, match=r"trajectory id 2, 4 steps.*not finite at step\(s\) \[3\].*group's order"):
+        bad.sample(2)

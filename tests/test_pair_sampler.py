@@ -382,11 +382,13 @@ def test_bookkeeping_stays_on_the_cpu_and_takes_any_index_type():
     storage = LazyTensorStorage(100)
     sampler = TrajectoryPairSampler(num_pairs=2)
     TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=2)
-    storage.set(range(6), _episodes([3, 3], [1.0, 2.0]))  # the storage calls mark_update
-    sampler.mark_update(torch.arange(3, 6, dtype=torch.int32), storage=storage)
     import numpy as np
 
+    steps = _episodes([3, 3], [1.0, 2.0])
+    storage.set(range(3), steps[:3])  # a writer then calls mark_update with its index
     sampler.mark_update(np.arange(0, 3), storage=storage)
+    storage.set(range(3, 6), steps[3:])
+    sampler.mark_update(torch.arange(3, 6, dtype=torch.int32), storage=storage)
     assert sampler._slot_uid.device.type == "cpu" and sampler._flat.device.type == "cpu"
     index, info = sampler.sample(storage, 2)
     assert index.device.type == "cpu" and all(v.device == storage.device for v in info.values())
@@ -426,3 +428,195 @@ def test_generator_is_public_and_kept_in_the_state(hopper_batches):
     assert isinstance(restored.generator, torch.Generator)
     torch.manual_seed(123)  # the global generator is not used
     assert torch.equal(restored_rb.sample()["index"], expected)
+
+
+# ---- issue 19: refused writes change nothing, batched-env collectors, discounted returns, NaN rewards -----
+
+
+def _counted(steps, counts):
+    """`steps` with a StepCounter-like "step_count" entry."""
+    steps["step_count"] = torch.tensor(counts)[:, None]
+    return steps
+
+
+def _trajectory(traj_id, counts, *, done_last=False, reward=1.0):
+    """Steps `counts` of one trajectory; done on the last one if `done_last`."""
+    n = len(counts)
+    done = torch.zeros(n, 1, dtype=torch.bool)
+    done[-1] = done_last
+    return TensorDict(
+        {
+            "observation": torch.zeros(n, 1),
+            "step_count": torch.tensor(counts)[:, None],
+            "collector": {"traj_ids": torch.full((n,), traj_id)},
+            "next": {"reward": torch.full((n, 1), reward), "done": done},
+        },
+        batch_size=[n],
+    )
+
+
+def test_issue19_item7_guarded_refusals_write_nothing_and_later_writes_work():
+    from torchrl_sors.episode_index import FlatSteps
+
+    storage = LazyTensorStorage(100)
+    sac_rb = TensorDictReplayBuffer(storage=storage, batch_size=4, transform=FlatSteps())
+    sampler = TrajectoryPairSampler(num_pairs=2)
+    pair_rb = TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=2)
+    with pytest.raises(KeyError, match=r"lacks \('collector', 'traj_ids'\).*Entries present"):
+        sac_rb.extend(TensorDict(observation=torch.zeros(3, 1), batch_size=[3]))
+    reused = _counted(_episodes([2, 2], [1.0, 0.0]), [0, 1, 0, 1])
+    reused["collector", "traj_ids"] = torch.full((4,), 7)  # two episodes under one id
+    with pytest.raises(ValueError, match="trajectory id 7 starts a new episode"):
+        sac_rb.extend(reused)
+    assert len(storage) == 0 and not storage.initialized, "a refused write stores nothing"
+    # a [num_envs, T] rollout is written flat, env after env, each env's episodes kept apart
+    rollout = torch.stack([_counted(_episodes([3], [2.0]), [0, 1, 2]), _counted(_episodes([3], [5.0], 1), [0, 1, 2])])
+    sac_rb.extend(rollout)
+    assert storage[:6].batch_size == torch.Size([6]) and sampler.num_episodes == 2
+    assert storage[:6]["collector", "traj_ids"].tolist() == [0, 0, 0, 1, 1, 1]
+    assert sorted(set(pair_rb.sample()["episode_return"].tolist())) == [2.0, 5.0]
+    sac_rb.extend(_counted(_episodes([2], [1.0], 2), [0, 1]))  # and flat writes go on as before
+    assert sampler.num_episodes == 3 and len(storage) == 8
+
+
+def test_issue19_item7_unguarded_non_flat_write_error_names_the_fix():
+    storage = LazyTensorStorage(10)
+    sac_rb = TensorDictReplayBuffer(storage=storage)
+    TensorDictReplayBuffer(storage=storage, sampler=TrajectoryPairSampler(), batch_size=10)
+    with pytest.raises(ValueError, match=r"can\s+no longer take flat steps.*FlatSteps\(\).*reshape\(-1\)") as err:
+        sac_rb.extend(_episodes([2, 2], [1.0, 0.0]).reshape(2, 2))
+    assert "2 items of [2] steps" in str(err.value)
+
+
+@pytest.mark.parametrize("guarded", [False, True])
+def test_issue19_item7_a_refused_write_never_stitches_an_episode(guarded):
+    """Trajectory 5 loses steps 2-3 to a refused write; its steps 4-5 must not complete it."""
+    storage = LazyTensorStorage(100)
+    if guarded:  # refused before the write
+        from torchrl_sors.episode_index import FlatSteps
+
+        sac_rb = TensorDictReplayBuffer(storage=storage, transform=FlatSteps())
+    else:  # refused by the sampler, after TorchRL stored it
+        sac_rb = TensorDictReplayBuffer(storage=storage)
+    sampler = TrajectoryPairSampler(num_pairs=4)
+    pair_rb = TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=4)
+    whole = torch.cat([_trajectory(0, [0, 1, 2], done_last=True), _trajectory(1, [0, 1], done_last=True)])
+    sac_rb.extend(torch.cat([whole, _trajectory(5, [0, 1])]))
+    bad = torch.cat([_trajectory(3, [0, 1], done_last=True), _trajectory(3, [0]), _trajectory(5, [2, 3])])
+    with pytest.raises(ValueError, match="trajectory id 3"):  # id 3 sorts before 5: base tracked neither
+        sac_rb.extend(bad)
+    sac_rb.extend(_trajectory(5, [4, 5], done_last=True))
+    assert _only_whole_episodes(sampler, storage) == sampler.num_episodes == 2
+    assert set(pair_rb.sample()["collector", "traj_ids"].tolist()) == {0, 1}
+
+
+def _batched_hopper():
+    from torchrl.envs import Compose, DoubleToFloat, RewardSum, SerialEnv, TransformedEnv
+
+    from tests.conftest import _hopper_with_counter
+    from torchrl_sors import DelayedReward
+
+    env = TransformedEnv(
+        SerialEnv(2, lambda: _hopper_with_counter(None)), Compose(DoubleToFloat(), DelayedReward(20), RewardSum())
+    )
+    env.set_seed(0)
+    return env
+
+
+def test_issue19_item7_collector_with_replay_buffer_and_a_batched_env():
+    """TorchRL's Collector(..., replay_buffer=rb) extends rb with [num_envs, T] rollouts."""
+    from torchrl.collectors import Collector
+
+    from torchrl_sors.episode_index import FlatSteps
+
+    torch.manual_seed(0)
+    storage = LazyTensorStorage(10_000)
+    sac_rb = TensorDictReplayBuffer(storage=storage, batch_size=100, transform=FlatSteps())
+    sampler = TrajectoryPairSampler(num_pairs=6)
+    pair_rb = TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=6)
+    collector = Collector(_batched_hopper(), None, frames_per_batch=60, total_frames=900, replay_buffer=sac_rb)
+    try:
+        for _ in collector:
+            pass
+    finally:
+        collector.shutdown()
+    assert len(storage) == 900 and storage[:900].batch_size == torch.Size([900])
+    truth = intact_episodes(storage)
+    assert sampler.num_episodes == len(truth) > 10
+    sample = pair_rb.sample()
+    assert set(sample["collector", "traj_ids"].unique().tolist()) <= truth
+    for ep in episodes_of(sample):
+        check_whole_episode(ep)  # each episode: one env's steps, in time order, whole
+
+    plain = TensorDictReplayBuffer(storage=LazyTensorStorage(1000))
+    _ = TensorDictReplayBuffer(storage=plain.storage, sampler=TrajectoryPairSampler(), batch_size=10)
+    collector = Collector(_batched_hopper(), None, frames_per_batch=60, total_frames=60, replay_buffer=plain)
+    try:
+        with pytest.raises(ValueError, match=r"FlatSteps\(\).*Collector\(batched_env"):
+            for _ in collector:
+                pass
+    finally:
+        collector.shutdown()
+
+
+def test_issue19_item7_a_pair_buffer_over_a_written_storage_is_refused():
+    storage = LazyTensorStorage(100)
+    sac_rb = TensorDictReplayBuffer(storage=storage)
+    sac_rb.extend(_episodes([2, 3], [1.0, 2.0]))
+    sampler = TrajectoryPairSampler(num_pairs=2)
+    pair_rb = TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=2)
+    with pytest.raises(RuntimeError, match="already held 5 rows.*build its buffer before the first write"):
+        pair_rb.sample()
+    with pytest.raises(RuntimeError, match="already held 5 rows"):
+        sac_rb.extend(_episodes([2], [1.0], first_traj=2))
+    # restoring a state saved with the storage's is the way to index an already written storage
+    state = sampler.state_dict()
+    with pytest.raises(RuntimeError, match="already held 7 rows"):  # the SAC buffer's write is stored
+        sac_rb.extend(_episodes([2], [1.0], first_traj=3))  # still refused: nothing indexed
+    fresh_storage = LazyTensorStorage(100)
+    early = TrajectoryPairSampler(num_pairs=2)
+    TensorDictReplayBuffer(storage=fresh_storage, sampler=early, batch_size=2)
+    TensorDictReplayBuffer(storage=fresh_storage).extend(_episodes([2, 3], [1.0, 2.0]))
+    late = TrajectoryPairSampler(num_pairs=2)
+    late_rb = TensorDictReplayBuffer(storage=fresh_storage, sampler=late, batch_size=2)
+    late.load_state_dict(early.state_dict())
+    assert late_rb.sample().numel() == 2 * (2 + 3) and state["slot_uid"] is None
+
+
+def test_issue19_item16_discounted_return_of_an_episode_split_over_extends():
+    """The discount goes on across writes: sum_t gamma**t r_t over the whole episode."""
+    import numpy as np
+
+    gamma = 0.9
+    rewards = np.array([0.5, -1.0, 2.0, 0.0, 3.0, 1.5, 4.0])  # episode A, written in 3 parts
+    storage = LazyTensorStorage(100)
+    sampler, rb, pair_rb = buffers(storage, num_pairs=8, discount=gamma)
+    a = _trajectory(0, list(range(7)), done_last=True)
+    a["next", "reward"] = torch.tensor(rewards, dtype=torch.float32)[:, None]
+    expected_a = float(np.sum(rewards * gamma ** np.arange(7)))
+    parts = (rewards[:2], rewards[2:5], rewards[5:])  # what a discount restarting at each write would give
+    restarted_a = float(sum(np.sum(part * gamma ** np.arange(len(part))) for part in parts))
+    b_return = (expected_a + restarted_a) / 2  # B (one step) lies between the right and the restarted A
+    assert expected_a < b_return < restarted_a
+    rb.extend(a[:2])
+    rb.extend(torch.cat([a[2:5], _trajectory(1, [0], done_last=True, reward=b_return)]))
+    rb.extend(a[5:])
+    stored = sampler.complete_episodes()
+    np.testing.assert_allclose(stored.returns.numpy(), [b_return, expected_a], rtol=1e-6)
+    sample = pair_rb.sample()
+    first = sample["episode_id"] % 2 == 0
+    a_steps = sample["collector", "traj_ids"] == 0
+    np.testing.assert_allclose(sample["episode_return"][a_steps].numpy(), expected_a, rtol=1e-6)
+    # B is preferred to A in every pair: label 0 where A comes first, 1 where B does
+    assert (sample["pair_label"][first & a_steps] == 0.0).all()
+    assert (sample["pair_label"][first & ~a_steps] == 1.0).all()
+
+
+def test_issue19_item6_nan_env_reward_is_refused_naming_the_episode():
+    storage = LazyTensorStorage(100)
+    sampler, rb, pair_rb = buffers(storage, num_pairs=4)
+    steps = _episodes([3, 4, 2], [1.0, 2.0, 3.0])
+    steps["next", "reward"][4] = float("nan")  # step 1 of the second episode (trajectory id 1)
+    rb.extend(steps)
+    with pytest.raises(ValueError, match=r"trajectory id 1, 4 steps.*not finite at step\(s\) \[1\]"):
+        pair_rb.sample()

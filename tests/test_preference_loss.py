@@ -324,3 +324,80 @@ def test_plain_module_bad_outputs_get_clear_errors():
         module.module[0].weight[0, 0] = float("nan")
     with pytest.raises(FloatingPointError, match="non-finite"):
         PreferenceLoss(module)(tiny_batch())
+
+
+def test_issue19_item12_bradley_terry_loss_takes_integer_and_bool_labels():
+    returns = torch.tensor([2.0, 0.0, 0.0, 1.0, 1.0, 1.0])
+    expected = bradley_terry_loss(returns, torch.tensor([1.0, 0.0, 1.0]))
+    for labels in (torch.tensor([1, 0, 1]), torch.tensor([True, False, True])):
+        torch.testing.assert_close(bradley_terry_loss(returns, labels), expected)
+    with pytest.raises(ValueError, match=r"labels must lie in \[0, 1\].*got \[2.0\]"):
+        bradley_terry_loss(returns, torch.tensor([2, 0, 1]))
+    with pytest.raises(ValueError, match=r"labels of shape \(2,\) do not match the 3 pairs"):
+        bradley_terry_loss(returns, torch.tensor([1, 0]))
+
+
+@pytest.fixture(scope="module")
+def hopper_pairs():
+    """A real per-member pair sample (3 pairs x 2 members of random-policy Hopper episodes)."""
+    torch.manual_seed(0)
+    _, pair_rb = _pair_buffer(600, 0, num_pairs=3, num_members=2)
+    return pair_rb.sample().exclude("index")
+
+
+def _first_row(sample, episode):
+    return int((sample["episode_id"] == episode).nonzero()[0])
+
+
+def test_issue19_item6_inconsistent_pair_samples_are_refused(hopper_pairs):
+    net = RewardEnsemble(hopper_pairs["observation"].shape[-1] + 3, num_members=2)
+    loss_fn = PreferenceLoss(net)
+    loss_fn(hopper_pairs)  # the sampler's own sample passes
+    ids = hopper_pairs["episode_id"]
+
+    other = hopper_pairs.clone()  # the two episodes of pair 1 carry different labels
+    row = _first_row(other, 3)
+    other["pair_label"][row] = 1.0 - other["pair_label"][row] if other["pair_label"][row] != 0.5 else 1.0
+    with pytest.raises(ValueError, match=r"'pair_label' differs between the steps of pair\(s\) \[1\]"):
+        loss_fn(other)
+    inside = hopper_pairs.clone()  # the steps of one episode disagree
+    row = _first_row(inside, 4) + 1
+    inside["pair_label"][row] = 0.5 if inside["pair_label"][row] != 0.5 else 0.0
+    with pytest.raises(ValueError, match=r"'pair_label' differs between the steps of pair\(s\) \[2\]"):
+        loss_fn(inside)
+    member = hopper_pairs.clone()  # a step of pair 0 tagged with the other member
+    member["member_id"][_first_row(member, 1)] = 1
+    with pytest.raises(ValueError, match=r"'member_id' differs between the steps of pair\(s\) \[0\]"):
+        loss_fn(member)
+    member["member_id"] = member["member_id"] - 1
+    with pytest.raises(ValueError, match=r"'member_id' holds negative ids \(-1\)"):
+        loss_fn(member)
+    gap = hopper_pairs[ids != 3]  # episode 3 has no step: pair 1 would compare against nothing
+    with pytest.raises(ValueError, match=r"episode\(s\) \[3\] of 0\.\.11 have no step"):
+        loss_fn(gap)
+    for wrong in (10, 14):  # ids are 0..11
+        with pytest.raises(ValueError, match=f"num_episodes={wrong}, but 'episode_id' goes up to 11"):
+            PreferenceLoss(net, num_episodes=wrong)(hopper_pairs)
+    PreferenceLoss(net, num_episodes=12)(hopper_pairs)
+
+
+def test_issue19_item6_interleaved_episodes_are_refused_only_with_a_discount(hopper_pairs):
+    net = RewardEnsemble(hopper_pairs["observation"].shape[-1] + 3, num_members=2)
+    ids = hopper_pairs["episode_id"]
+    a, b = _first_row(hopper_pairs, 0) + 1, _first_row(hopper_pairs, 1)  # swap a step of episodes 0 and 1
+    order = torch.arange(ids.numel())
+    order[a], order[b] = b, a
+    interleaved = hopper_pairs[order]
+    with pytest.raises(ValueError, match=r"discount=0\.99.*episode\(s\) \[0, 1\] of 'episode_id' are split"):
+        PreferenceLoss(net, discount=0.99)(interleaved)
+    # undiscounted, the order of the steps does not change a return: accepted, and the same loss
+    torch.testing.assert_close(
+        PreferenceLoss(net)(interleaved)["loss_preference"], PreferenceLoss(net)(hopper_pairs)["loss_preference"]
+    )
+
+
+def test_issue19_item6_check_inputs_false_skips_the_checks(hopper_pairs):
+    net = RewardEnsemble(hopper_pairs["observation"].shape[-1] + 3, num_members=2)
+    inside = hopper_pairs.clone()
+    inside["pair_label"][_first_row(inside, 4) + 1] = 0.25
+    assert torch.isfinite(PreferenceLoss(net, check_inputs=False)(inside)["loss_preference"])

@@ -272,3 +272,9 @@ def test_plain_module_misuse_gets_clear_errors(transitions):
         module.module[0].weight[0, 0] = float("nan")
     with pytest.raises(FloatingPointError, match="not finite"):
         rb.sample()
+
+
+def test_issue19_item12_ensemble_on_a_batch_without_action_names_the_missing_key(net, transitions):
+    rb = make_buffer(net, transitions.exclude("action"))  # a Hopper batch without its actions
+    with pytest.raises(KeyError, match=r"reads action, which the batch lacks\. Entries present: .*observation"):
+        rb.sample()

@@ -363,8 +363,11 @@ def test_async_collection_keeps_the_schedule_and_whole_episodes_and_follows_the_
 def test_reward_precision_auto_resolves_from_the_cpu(monkeypatch):
     from torchrl_sors import config
 
-    for native, device, expected in ((True, "cpu", "bf16"), (False, "cpu", "fp32"), (True, "cuda", "fp32")):
+    cases = ((True, True, "cpu", "bf16"), (False, True, "cpu", "fp32"), (True, True, "cuda", "fp32"))
+    cases += ((True, False, "cpu", "fp32"),)  # bf16 units, but a PyTorch build without oneDNN's bf16
+    for native, onednn_bf16, device, expected in cases:
         monkeypatch.setattr(config, "native_bf16_matmul", lambda native=native: native)
+        monkeypatch.setattr(config, "onednn_available", lambda p="fp32", ok=onednn_bf16: p == "fp32" or ok)
         cfg = tiny_config(device=device)
         cfg.reward.precision = "auto"
         assert apply_preset(cfg).reward.precision == expected

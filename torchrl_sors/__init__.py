@@ -2,7 +2,7 @@
 
 from torchrl_sors.chunked_reward import chunked_member_rewards
 from torchrl_sors.delayed_reward import DelayedReward
-from torchrl_sors.episode_index import CompleteEpisodes, EpisodeIndex
+from torchrl_sors.episode_index import CompleteEpisodes, EpisodeIndex, FlatSteps
 from torchrl_sors.group_sampler import TrajectoryGroupSampler
 from torchrl_sors.ircr import EpisodeStepSampler, GuidanceReward
 from torchrl_sors.pair_sampler import TrajectoryPairSampler
@@ -29,6 +29,7 @@ __all__ = [
     "bradley_terry_loss",
     "EpisodeIndex",
     "CompleteEpisodes",
+    "FlatSteps",
     "EpisodeStepSampler",
     "GuidanceReward",
     "EpisodeSubsetSampler",

@@ -12,8 +12,10 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.data.replay_buffers import Sampler, Storage
+from torchrl.envs import EnvBase
+from torchrl.envs.transforms import Transform
 
-__all__ = ["EpisodeIndex", "CompleteEpisodes"]
+__all__ = ["EpisodeIndex", "CompleteEpisodes", "FlatSteps"]
 
 
 @dataclass
@@ -57,6 +59,174 @@ def _stores(storage: Storage, key: NestedKey) -> bool:
     return False
 
 
+class _Groups(NamedTuple):
+    """The rows of one write grouped by trajectory id (each group in write order)."""
+
+    uniq: torch.Tensor  # [G] the trajectory ids, sorted
+    order: torch.Tensor  # [n] the rows, group after group
+    counts: torch.Tensor  # [G] rows per group
+    first: torch.Tensor  # [n] bool, over `order`: the group's first row
+    last: torch.Tensor  # [n] bool, over `order`: the group's last row
+
+
+def _group_steps(traj: torch.Tensor) -> _Groups:
+    uniq, inverse = torch.unique(traj, return_inverse=True)
+    order = torch.argsort(inverse, stable=True)
+    counts = torch.bincount(inverse, minlength=uniq.numel())
+    group = inverse[order]
+    first = torch.ones_like(group, dtype=torch.bool)
+    first[1:] = group[1:] != group[:-1]
+    last = torch.ones_like(first)
+    last[:-1] = first[1:]
+    return _Groups(uniq, order, counts, first, last)
+
+
+def _layout_problem(name: str, groups: _Groups, done: torch.Tensor, start: torch.Tensor | None) -> str | None:
+    """Why the steps of one write cannot be tracked as episodes, or None: within a write, a
+    trajectory id may not start a new episode after its first step nor go on after its end."""
+    ids = groups.uniq.repeat_interleave(groups.counts)  # the trajectory id of each row of `order`
+    if start is not None:
+        late_start = start[groups.order] & ~groups.first
+        if late_start.any():
+            traj_id = int(ids[late_start][0])
+            return (
+                f"{name}: trajectory id {traj_id} starts a new episode after its first step in one "
+                "write; every episode needs its own trajectory id."
+            )
+    early_end = done[groups.order] & ~groups.last
+    if early_end.any():
+        traj_id = int(ids[early_end][0])
+        return (
+            f"{name}: trajectory id {traj_id} has a step after its episode's end in one write; every "
+            "episode needs its own trajectory id."
+        )
+    return None
+
+
+def _non_flat_message(name: str, shape: tuple) -> str:
+    return (
+        f"{name}: written rows have batch shape {shape}, not flat steps. A storage built with ndim=1 stores "
+        "each row of a write as one item, so a [num_envs, T] batch (or a batched env's per-step rb.add) became "
+        f"{shape[0]} items of {list(shape[1:])} steps, and its first write fixed that layout: this storage can "
+        "no longer take flat steps. Build a new storage and write flat steps: give the buffer you extend the "
+        "transform torchrl_sors.episode_index.FlatSteps() (e.g. TensorDictReplayBuffer(storage=storage, "
+        "transform=FlatSteps())), which flattens every write before it is stored and so takes the batches of "
+        "Collector(batched_env, ..., replay_buffer=rb); or extend with rb.extend(batch.reshape(-1)). A "
+        "collector's per-step writes (extend_buffer=False) cannot be flattened: keep extend_buffer=True."
+    )
+
+
+def _unseen_rows_message(name: str, rows: int) -> str:
+    return (
+        f"{name}: the storage already held {rows} rows when this index first saw it. An episode index learns "
+        "about episodes as they are written (the storage tells the buffers built over it after each write), "
+        "so it would never see those: build its buffer before the first write of the shared storage, or "
+        "restore its state saved with the storage's (load_state_dict / loads)."
+    )
+
+
+class FlatSteps(Transform):
+    """Replay-buffer transform: what a buffer writes into an episode storage, flattened and checked before it is stored.
+
+    The episode samplers (:class:`EpisodeIndex` and its subclasses, e.g.
+    :class:`~torchrl_sors.TrajectoryPairSampler`) share the storage of the buffer that is written
+    (the SAC buffer) and need it to hold flat steps. TorchRL tells a buffer's sampler about a write
+    only after the storage holds it (the writer writes, then calls ``mark_update`` on every buffer
+    of the storage), so a sampler can refuse a write but not undo it; the inverse transforms of the
+    buffer that is extended are the step TorchRL runs before the write. Give this transform to that
+    buffer (``transform=FlatSteps()`` or ``rb.append_transform(FlatSteps())``):
+
+    - a batch with several batch dims, e.g. the ``[num_envs, T]`` rollouts that
+      ``Collector(batched_env, ..., replay_buffer=rb)`` extends the buffer with, is written flat:
+      env after env, each env's steps in time order (as TorchRL's ``FlattenTensorDict`` does); the
+      collector's trajectory ids keep each env's episodes apart. One step (batch ``[]``, ``rb.add``)
+      is written as it is;
+    - the steps are checked as an :class:`EpisodeIndex` checks them (the trajectory id, done and
+      reward entries present; within the write no trajectory id starts a new episode after its
+      first step or goes on after its end): a refused write raises before anything is stored.
+
+    A refused write's steps are never stored: an episode they belonged to is never sampled when the
+    index can see the gap (an integer ``start_key`` such as ``StepCounter``'s ``"step_count"``);
+    without a start entry, call ``drop_open_episodes()`` on the samplers after catching a refusal.
+    A batched env's per-step ``rb.add`` (a collector's ``extend_buffer=False``) cannot be flattened
+    here (TorchRL writes an ``add`` as one item); the sampler refuses it after the write. Sampling
+    (forward) is the identity.
+
+    Keyword Args:
+        traj_key / done_key / reward_key / start_key (NestedKey): as in :class:`EpisodeIndex`;
+            ``start_key`` is checked only when the written data holds it.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> storage = LazyTensorStorage(100)
+        >>> sac_rb = TensorDictReplayBuffer(storage=storage, transform=FlatSteps(), batch_size=4)
+        >>> index = EpisodeIndex()
+        >>> _ = TensorDictReplayBuffer(storage=storage, sampler=index)
+        >>> rollout = TensorDict(  # 2 envs x 3 steps; env 1 ends an episode on its last step
+        ...     {"collector": {"traj_ids": torch.tensor([[0, 0, 0], [1, 1, 1]])},
+        ...      "next": {"reward": torch.ones(2, 3, 1),
+        ...               "done": torch.tensor([[False, False, False], [False, False, True]])[..., None]}},
+        ...     batch_size=[2, 3])
+        >>> _ = sac_rb.extend(rollout)
+        >>> len(storage), index.num_episodes
+        (6, 1)
+        >>> bad = rollout.clone()
+        >>> bad["next", "done"][0, 0] = True  # trajectory 0 goes on after its end
+        >>> sac_rb.extend(bad)
+        Traceback (most recent call last):
+        ...
+        ValueError: FlatSteps: trajectory id 0 has a step after its episode's end in one write; ...
+        >>> len(storage)  # nothing was written
+        6
+    """
+
+    def __init__(
+        self,
+        *,
+        traj_key: NestedKey = ("collector", "traj_ids"),
+        done_key: NestedKey = ("next", "done"),
+        reward_key: NestedKey = ("next", "reward"),
+        start_key: NestedKey | None = "step_count",
+    ):
+        super().__init__(in_keys=[], out_keys=[])
+        self.traj_key, self.done_key, self.reward_key, self.start_key = traj_key, done_key, reward_key, start_key
+
+    def set_container(self, container) -> None:
+        if isinstance(container, EnvBase):
+            raise RuntimeError(
+                "FlatSteps is a replay-buffer transform (rb.append_transform(...)), not an env transform."
+            )
+        super().set_container(container)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict  # sampling: the identity
+
+    _call = forward
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        steps = tensordict.reshape(-1) if tensordict.ndim > 1 else tensordict
+        n = steps.numel()
+        required = [self.traj_key, self.done_key, self.reward_key]
+        missing = [key for key in required if steps.get(key, None) is None]
+        if missing:
+            raise KeyError(
+                f"FlatSteps: the written data lacks {', '.join(map(str, missing))}, which the episode samplers "
+                f"read. Trajectory ids come from a Collector (track_traj_ids=True, the default). Entries "
+                f"present: {', '.join(sorted(map(str, steps.keys(True, True))))}."
+            )
+        start = None if self.start_key is None else steps.get(self.start_key, None)
+        if start is not None:
+            start = start.reshape(n, -1)[:, 0]
+            start = start if start.dtype == torch.bool else start == 0
+        done = steps.get(self.done_key).reshape(n, -1).any(-1)
+        problem = _layout_problem("FlatSteps", _group_steps(steps.get(self.traj_key).reshape(n)), done, start)
+        if problem is not None:
+            raise ValueError(problem)
+        return steps
+
+
 class EpisodeIndex(Sampler):
     """Tracks which steps of a replay storage form complete, intact episodes, and their sparse returns.
 
@@ -65,7 +235,17 @@ class EpisodeIndex(Sampler):
     every complete episode still whole in the storage, the storage rows of its steps (in time
     order), its length and its sparse return ``sum_t discount**t r_t`` of ``reward_key``. It draws
     nothing itself (:meth:`sample` raises); as the sampler of a buffer it learns about episodes as
-    they are written, so build that buffer before the first write of the storage it shares.
+    they are written, so build that buffer before the first write of the storage it shares (or
+    restore its saved state with the storage's): over a storage that already holds rows it sees
+    for the first time, its first write or draw raises a ``RuntimeError``.
+
+    **Writes.** The storage must hold flat steps (``ndim=1``, one row a step). TorchRL tells a
+    buffer's sampler about a write only after the storage holds it, so a refused write is stored
+    but tracked by no episode (an open episode under one of its ids is never completed); the
+    buffer that is extended can refuse before anything is stored with :class:`FlatSteps`, which
+    also writes a collector's ``[num_envs, T]`` rollouts flat (``Collector(batched_env, ...,
+    replay_buffer=rb)``). A ``[num_envs, T]`` write to a storage without it is refused, and, as
+    the storage's first write, leaves it holding ``[T]`` items: the error says how to rebuild.
 
     **Bookkeeping.** Episodes are tracked incrementally in :meth:`mark_update`, which the storage
     calls after each write: steps are grouped by ``traj_key`` (a collector's
@@ -82,8 +262,10 @@ class EpisodeIndex(Sampler):
     ``"step_count"`` of TorchRL's ``StepCounter``, 0 on an episode's first step; or a boolean such
     as ``InitTracker``'s ``"is_init"``), a step that starts an episode closes any open episode under
     its id for good (it is never sampled), and an episode whose first step was never seen is
-    never complete. Without that entry, call :meth:`drop_open_episodes` whenever the collector or
-    env is replaced (the trainer does so at every ``train()``).
+    never complete; an integer step counter also shows steps that were never written (a write
+    whose first step of an open episode is not its next count breaks that episode). Without that
+    entry, call :meth:`drop_open_episodes` whenever the collector or env is replaced (the trainer
+    does so at every ``train()``) or after a refused write.
 
     **Threads.** :attr:`lock` (a re-entrant lock) guards the bookkeeping: :meth:`mark_update`,
     :meth:`sample`, :meth:`state_dict`, :meth:`load_state_dict` and the queries below take it, and
@@ -235,33 +417,37 @@ class EpisodeIndex(Sampler):
 
     def _mark(self, index: torch.Tensor, storage: Storage) -> None:
         name = type(self).__name__
-        if self._slot_uid is None:
-            self._slot_uid = torch.full((storage.max_size,), -1, dtype=torch.int64)
-        if self._reads_start is None:
-            self._reads_start = self.start_key is not None and _stores(storage, self.start_key)
-        self._alive_rows = None
+        reads_start = self._reads_start
+        if reads_start is None:  # known after the first write
+            reads_start = self.start_key is not None and _stores(storage, self.start_key)
         # A write larger than the storage overwrote its own first rows: only the last max_size rows
         # are stored, and any episode it touches may have lost its start, so all are dropped.
         self_overwritten = index.numel() > storage.max_size
         if self_overwritten:
             index = index[-storage.max_size :]
-        keys = [self.traj_key, self.done_key, self.reward_key] + ([self.start_key] if self._reads_start else [])
+        keys = [self.traj_key, self.done_key, self.reward_key] + ([self.start_key] if reads_start else [])
         data = self._read_rows(storage, index, keys)
         if data.ndim != 1:
-            raise ValueError(
-                f"{name}: written rows have batch shape {tuple(data.batch_size)}; "
-                "extend the buffer with flat steps, e.g. rb.extend(batch.reshape(-1))."
-            )
+            raise ValueError(_non_flat_message(name, tuple(data.batch_size)))
+        if self._slot_uid is None:  # the first write this index sees
+            stored, written = len(storage), index.unique().numel()
+            if stored > written:
+                raise RuntimeError(_unseen_rows_message(name, stored - written))
+            self._slot_uid = torch.full((storage.max_size,), -1, dtype=torch.int64)
+            self._reads_start = reads_start
+        self._alive_rows = None
         n = index.numel()
         traj = data.get(self.traj_key).reshape(n)
         done = data.get(self.done_key).reshape(n, -1).any(-1)
         reward = data.get(self.reward_key).reshape(n, -1).sum(-1).to(torch.float64)
-        start = None
-        if self._reads_start:
+        start = count = None
+        if reads_start:
             start = data.get(self.start_key).reshape(n, -1)[:, 0]
-            start = start if start.dtype == torch.bool else start == 0
+            # an integer step counter (StepCounter's step_count) also shows steps that were never written
+            count, start = (None, start) if start.dtype == torch.bool else (start, start == 0)
 
-        # 1. Episodes that just lost a slot to the overwrite can never be sampled again.
+        # 1. Episodes that just lost a slot to the overwrite can never be sampled again (whether
+        #    or not this write is refused below: its rows are stored either way).
         previous = self._slot_uid[index]
         lost = previous[previous >= 0].unique()
         if lost.numel():
@@ -271,32 +457,32 @@ class EpisodeIndex(Sampler):
             for episode in self._open.values():
                 episode.broken |= episode.uid in lost_set
 
-        # 2. Group the written rows by trajectory, keeping their write order (= time order).
-        #    One iteration per trajectory present in this write (about num_envs), not per step.
-        uniq, inverse = torch.unique(traj, return_inverse=True)
-        order = torch.argsort(inverse, stable=True)
-        counts = torch.bincount(inverse, minlength=uniq.numel())
+        # 2. Group the written rows by trajectory, keeping their write order (= time order), and
+        #    check the whole write before any episode changes.
+        groups = _group_steps(traj)
+        problem = _layout_problem(name, groups, done, start)
+        if problem is not None:
+            # Refused, but already stored (TorchRL tells a sampler about a write after it): its rows
+            # belong to no episode, and an open episode under one of its ids misses these steps.
+            self._slot_uid[index] = -1
+            for traj_id in groups.uniq.tolist():
+                if traj_id in self._open:
+                    self._open[traj_id].broken = True
+            raise ValueError(problem)
+
+        # 3. Extend the open episodes: one iteration per trajectory present in this write (about
+        #    num_envs), not per step.
         row_uid = torch.empty(n, dtype=torch.int64)
-        for traj_id, rows in zip(uniq.tolist(), order.split(counts.tolist())):
-            ends = done[rows]
-            starts = None if start is None else start[rows]
-            if starts is not None and starts[1:].any():
-                raise ValueError(
-                    f"{name}: trajectory id {traj_id} starts a new episode after its first "
-                    "step in one write; every episode needs its own trajectory id."
-                )
-            if ends[:-1].any():
-                raise ValueError(
-                    f"{name}: trajectory id {traj_id} has a step after its episode's end "
-                    "in one write; every episode needs its own trajectory id."
-                )
+        for traj_id, rows in zip(groups.uniq.tolist(), groups.order.split(groups.counts.tolist())):
             episode = self._open.get(traj_id)
-            if episode is not None and starts is not None and starts[0]:
+            if episode is not None and start is not None and start[rows[0]]:
                 episode = None  # a stale open episode (e.g. a replaced collector): it never ends
+            elif episode is not None and count is not None and int(count[rows[0]]) != episode.length:
+                episode.broken = True  # steps between its last write and this one were never written
             if episode is None:
                 # Without its first step (start_key stored but not set), an episode is never complete.
                 episode = self._open[traj_id] = _OpenEpisode(uid=self._next_uid)
-                episode.broken = starts is not None and not bool(starts[0])
+                episode.broken = start is not None and not bool(start[rows[0]])
                 self._next_uid += 1
             episode.broken |= self_overwritten
             r = reward[rows]
@@ -306,7 +492,7 @@ class EpisodeIndex(Sampler):
             episode.length += rows.numel()
             episode.chunks.append(index[rows])
             row_uid[rows] = episode.uid
-            if ends[-1]:
+            if done[rows[-1]]:
                 del self._open[traj_id]
                 if not episode.broken:
                     self._add_complete(episode)
@@ -374,6 +560,32 @@ class EpisodeIndex(Sampler):
         with self.lock:
             alive = self._alive()
             return CompleteEpisodes(self._ep_len[alive], self._ep_return[alive])
+
+    def _episodes_to_draw(self, storage: Storage, use: str) -> CompleteEpisodes:
+        """:meth:`complete_episodes` for a draw that makes ``use`` of the returns (under :attr:`lock`).
+
+        Refuses a storage that holds rows this index never saw written, and a non-finite sparse
+        return (a NaN env reward would compare false in every label), naming the episode.
+        """
+        name = type(self).__name__
+        if self._slot_uid is None and len(storage):
+            raise RuntimeError(_unseen_rows_message(name, len(storage)))
+        stored = self.complete_episodes()
+        bad = ~torch.isfinite(stored.returns)
+        if bad.any():
+            position = int(bad.nonzero()[0])
+            rows, _ = self.episode_steps(torch.tensor([position]))
+            steps = _read(storage, rows, [self.traj_key, self.reward_key], name)
+            reward = steps.get(self.reward_key).reshape(rows.numel(), -1)
+            at = (~torch.isfinite(reward)).any(-1).nonzero().squeeze(-1).tolist()
+            traj = int(steps.get(self.traj_key).reshape(-1)[0])
+            raise ValueError(
+                f"{name}: stored episode {position} (trajectory id {traj}, {rows.numel()} steps at storage rows "
+                f"{rows[:3].tolist()}...) has the sparse return {float(stored.returns[position])}: its "
+                f"{self.reward_key!r} is not finite at step(s) {at[:5]}. {use} compares returns, which a "
+                "non-finite return cannot take part in (NaN compares false): fix the env's reward."
+            )
+        return stored
 
     def episode_steps(self, episodes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Storage rows of all steps of the episodes at positions ``episodes`` (``[E]`` int64, repeats allowed).

@@ -51,6 +51,7 @@ class TrajectoryGroupSampler(EpisodeIndex):
     Raises:
         RuntimeError: on :meth:`sample` while fewer than ``group_size`` complete episodes are
             stored; see :attr:`ready`.
+        ValueError: on :meth:`sample` when a stored episode's sparse return is not finite, naming it.
 
     Examples:
         >>> import torch
@@ -131,7 +132,7 @@ class TrajectoryGroupSampler(EpisodeIndex):
                 f"num_groups={self.num_groups} groups; build the buffer with batch_size=sampler.num_groups."
             )
         with self.lock:
-            stored = self.complete_episodes()
+            stored = self._episodes_to_draw(storage, "A group's order")
             n = stored.lengths.numel()
             if n < k:
                 raise RuntimeError(

@@ -36,8 +36,12 @@ class TrajectoryPairSampler(EpisodeIndex):
         pair_rb = TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=sampler.num_pairs)
 
     Build ``pair_rb`` before the first write (its sampler learns about episodes as they are
-    written) and extend only one of the buffers. The pair buffer's ``batch_size`` counts pairs and
-    must equal ``num_pairs``.
+    written; over a storage already written it raises) and extend only one of the buffers, with
+    flat steps: ``sac_rb.extend(batch.reshape(-1))``, or build the buffer you extend with
+    ``transform=FlatSteps()`` (:class:`~torchrl_sors.episode_index.FlatSteps`), which writes a
+    batched env's ``[num_envs, T]`` rollouts flat, e.g. from ``Collector(..., replay_buffer=sac_rb)``,
+    and refuses a bad write before anything is stored. The pair buffer's ``batch_size`` counts
+    pairs and must equal ``num_pairs``.
 
     Which episodes count (complete, intact, seen from their first step), the threading rules and
     the saved state are those of :class:`~torchrl_sors.EpisodeIndex`, the bookkeeping this class
@@ -77,6 +81,8 @@ class TrajectoryPairSampler(EpisodeIndex):
     Raises:
         RuntimeError: on :meth:`sample` while fewer than two complete episodes are stored; see
             :attr:`ready` and :attr:`num_episodes`.
+        ValueError: on :meth:`sample` when a stored episode's sparse return is not finite (a NaN
+            env reward would compare false in every label), naming the episode.
 
     Examples:
         >>> import torch
@@ -146,7 +152,7 @@ class TrajectoryPairSampler(EpisodeIndex):
                 "pairs: build it with batch_size=sampler.num_pairs."
             )
         with self.lock:
-            stored = self.complete_episodes()
+            stored = self._episodes_to_draw(storage, "A pair label")
             n = stored.lengths.numel()
             if n < 2:
                 raise RuntimeError(

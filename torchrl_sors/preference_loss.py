@@ -105,15 +105,40 @@ def bradley_terry_loss(returns: torch.Tensor, labels: torch.Tensor) -> torch.Ten
     logits against ``labels`` (1: first preferred, 0: second, 0.5: tie).
 
     Args:
-        returns: ``[..., 2 * P]`` predicted returns.
-        labels: ``[P]`` or ``[..., P]`` soft labels.
+        returns: ``[..., 2 * P]`` predicted returns (floating).
+        labels: ``[P]`` or ``[..., P]`` soft labels in ``[0, 1]``; integer or bool labels are cast
+            to the returns' dtype.
 
     Returns:
         ``[..., P]`` per-pair losses.
+
+    Examples:
+        >>> import torch
+        >>> R = torch.tensor([2.0, 0.0, 0.0, 1.0])
+        >>> bradley_terry_loss(R, torch.tensor([1, 0]))   # int labels, as the float ones
+        tensor([0.1269, 0.3133])
     """
+    if not returns.is_floating_point():
+        raise TypeError(f"bradley_terry_loss: returns must be a floating tensor, got {returns.dtype}.")
+    if returns.shape[-1] % 2:
+        raise ValueError(f"bradley_terry_loss: returns of shape {tuple(returns.shape)}; the last dim holds 2 * P.")
     pairs = returns.unflatten(-1, (-1, 2))
     logits = pairs[..., 0] - pairs[..., 1]
-    return F.binary_cross_entropy_with_logits(logits, labels.expand_as(logits), reduction="none")
+    labels = torch.as_tensor(labels, device=logits.device).to(logits.dtype)
+    try:
+        labels = labels.expand_as(logits)
+    except RuntimeError:
+        raise ValueError(
+            f"bradley_terry_loss: labels of shape {tuple(labels.shape)} do not match the {logits.shape[-1]} pairs "
+            f"of returns of shape {tuple(returns.shape)}; expected [P] or {list(logits.shape)}."
+        ) from None
+    bad = ~((labels >= 0) & (labels <= 1))  # NaN is bad too
+    if bad.any():
+        raise ValueError(
+            f"bradley_terry_loss: labels must lie in [0, 1] (1: first preferred, 0: second, 0.5: tie); "
+            f"got {labels[bad].unique().tolist()[:5]}."
+        )
+    return F.binary_cross_entropy_with_logits(logits, labels, reduction="none")
 
 
 @functools.lru_cache(maxsize=256)
@@ -252,8 +277,9 @@ class PreferenceLoss(LossModule):
     Keyword Args:
         discount (float): discount of the predicted return. Defaults to 1.0 (the released code; the
             paper text uses a discounted return).
-        num_episodes (int, optional): the number of episodes of every sample, if fixed; avoids a
-            device sync and keeps the loss compilable. Read from ``episode_id`` otherwise.
+        num_episodes (int, optional): the number of episodes of every sample, if fixed; read from
+            ``episode_id`` otherwise (one device sync). With ``check_inputs``, the ids must be
+            exactly ``0..num_episodes-1``.
         reduction ("mean" | "sum" | "none"): reduction over pairs and members. Defaults to "mean".
         precision ("fp32" | "bf16"): input precision of a :class:`~torchrl_sors.RewardEnsemble`'s
             matrix products. "bf16" uses the CPU's bf16 matrix units (about 3 significant digits per
@@ -271,6 +297,12 @@ class PreferenceLoss(LossModule):
             "chunked" on other CPUs and "autograd" elsewhere.
         chunk_size (int): rows per member per chunk of the "chunked" kernel. Defaults to 1024.
         check_finite (bool): raise ``FloatingPointError`` on a non-finite loss. Defaults to True.
+        check_inputs (bool): refuse (``ValueError``) a sample that is not whole pairs (groups) of
+            episodes: ids with gaps or beyond ``num_episodes``, an episode split into several
+            blocks when ``discount < 1``, a ``pair_label`` or ``member_id`` that differs between
+            the steps of one pair (group). A few whole-batch tensor ops and two device syncs per
+            call (``python benchmarks/reward_update.py --check-inputs both`` times them); ``False``
+            skips them, for samples known to be well formed. Defaults to True.
         group_size (int): episodes per group; 2 (default): pairs and Bradley-Terry, > 2: groups
             and Plackett-Luce (see *Listwise ranking*).
 
@@ -354,6 +386,7 @@ class PreferenceLoss(LossModule):
         kernel: Kernel = "auto",
         chunk_size: int = 1024,
         check_finite: bool = True,
+        check_inputs: bool = True,
         group_size: int = 2,
     ):
         super().__init__()
@@ -402,6 +435,7 @@ class PreferenceLoss(LossModule):
         self.kernel = kernel
         self.chunk_size = chunk_size
         self.check_finite = check_finite
+        self.check_inputs = check_inputs
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -481,13 +515,96 @@ class PreferenceLoss(LossModule):
             )
         return value
 
+    def _check_layout(
+        self, episode_id: torch.Tensor, num_episodes: int, member: torch.Tensor | None, step_label: torch.Tensor | None
+    ) -> None:
+        """Refuses a sample whose ids, members or labels do not describe whole pairs (groups) of episodes.
+
+        Every episode ``0..num_episodes-1`` has a step; with ``discount < 1`` each episode's steps are
+        one contiguous block; ``member_id`` and ``pair_label`` are the same on every step of a pair
+        (group). A few passes over the ids (per-episode min and max of each entry) and two device
+        syncs, whatever the batch size; the error path finds what to name.
+        """
+        keys, k = self.tensor_keys, self.group_size
+        span = torch.stack(episode_id.aminmax()).tolist()
+        if span[0] < 0:
+            raise ValueError(
+                f"PreferenceLoss: {keys.episode_id!r} holds negative ids ({span[0]}); episodes are 0, 1, ..."
+            )
+        if span[1] != num_episodes - 1:
+            raise ValueError(
+                f"PreferenceLoss: num_episodes={num_episodes}, but {keys.episode_id!r} goes up to {span[1]}; "
+                f"expected ids 0..{num_episodes - 1} (num_episodes=None reads the count from the ids)."
+            )
+        if member is not None and (
+            member.is_floating_point() or member.dtype == torch.bool or member.numel() != episode_id.numel()
+        ):
+            raise TypeError(
+                f"PreferenceLoss: {keys.member_id!r} must be an integer tensor with one value per step "
+                f"({episode_id.numel()}); got {member.dtype} with {member.numel()} values."
+            )
+        # per episode, the min and max of each entry (float32: exact for member ids and labels);
+        # an episode without a step keeps the initial +inf
+        entries = [(keys.member_id, member)] if member is not None else []
+        entries += [(keys.pair_label, step_label)] if step_label is not None else []
+        low, high = [], []
+        for _, values in entries:
+            values = values.to(torch.float32)
+            low.append(values.new_full((num_episodes,), math.inf).scatter_reduce_(0, episode_id, values, "amin"))
+            high.append(values.new_full((num_episodes,), -math.inf).scatter_reduce_(0, episode_id, values, "amax"))
+        missing = torch.isinf(low[-1]) if low else torch.bincount(episode_id, minlength=num_episodes) == 0
+        flags = [missing.any(), (low[0] < 0).any() if member is not None else missing.new_zeros(())]
+        for lo, hi in zip(low, high, strict=True):  # one value per pair (group): its min = its max
+            flags.append((lo.view(-1, k).amin(-1) != hi.view(-1, k).amax(-1)).any())
+        contiguous = self.discount != 1.0
+        if contiguous:  # one block per episode: num_episodes - 1 changes of id
+            flags.append(torch.count_nonzero(episode_id[1:] != episode_id[:-1]) != num_episodes - 1)
+        flags = torch.stack(flags).tolist()
+        if not any(flags):
+            return
+        unit = "pair" if k == 2 else "group"
+        if flags[0]:
+            missing = missing.nonzero().squeeze(-1).tolist()
+            raise ValueError(
+                f"PreferenceLoss: episode(s) {missing[:5]} of 0..{num_episodes - 1} have no step in "
+                f"{keys.episode_id!r}; every episode of each {unit} needs its steps (ids must not have gaps)."
+            )
+        if flags[1]:
+            raise ValueError(
+                f"PreferenceLoss: {keys.member_id!r} holds negative ids ({int(member.min())}); members are 0, 1, ..."
+            )
+        for (key, values), lo, hi, flag in zip(entries, low, high, flags[2:], strict=False):
+            if flag:
+                bad = (lo.view(-1, k).amin(-1) != hi.view(-1, k).amax(-1)).nonzero().squeeze(-1)
+                g = int(bad[0])
+                raise ValueError(
+                    f"PreferenceLoss: {key!r} differs between the steps of {unit}(s) {bad[:5].tolist()}, which "
+                    f"must share one value ({unit} g is episodes {k}g..{k}g+{k - 1}); {unit} {g} holds "
+                    f"{values[episode_id // k == g].unique().tolist()[:5]}."
+                )
+        starts = torch.cat([episode_id.new_ones(1, dtype=torch.bool), episode_id[1:] != episode_id[:-1]])
+        split = (torch.bincount(episode_id[starts], minlength=num_episodes) > 1).nonzero().squeeze(-1).tolist()
+        raise ValueError(
+            f"PreferenceLoss: with discount={self.discount}, each episode's steps must be one contiguous "
+            f"block in time order, but episode(s) {split[:5]} of {keys.episode_id!r} are split into several "
+            "blocks (interleaved with other episodes); group each episode's steps, in time order."
+        )
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys, k = self.tensor_keys, self.group_size
         episode_id = self._entry(tensordict, keys.episode_id, "each step's episode").reshape(-1)
         if episode_id.is_floating_point() or episode_id.dtype == torch.bool:
             raise TypeError(f"PreferenceLoss: {keys.episode_id!r} must be an integer tensor, got {episode_id.dtype}.")
+        if episode_id.numel() == 0:
+            raise ValueError("PreferenceLoss: the sample has no steps.")
+        step_label = None
         if k == 2:
             step_label = self._entry(tensordict, keys.pair_label, "each step's pair label").reshape(-1)
+            if step_label.numel() != episode_id.numel():
+                raise ValueError(
+                    f"PreferenceLoss: {keys.pair_label!r} must hold one value per step ({episode_id.numel()} "
+                    f"steps); got {step_label.numel()} values."
+                )
             bad = ~((step_label >= 0) & (step_label <= 1))  # NaN is bad too
             if bad.any():
                 raise ValueError(
@@ -507,9 +624,12 @@ class PreferenceLoss(LossModule):
             what = "pairs need an even number" if k == 2 else f"groups of group_size={k} need a multiple of {k}"
             raise ValueError(f"PreferenceLoss: got {num_episodes} episodes; {what}.")
         member = tensordict.get(keys.member_id, None)
+        member = None if member is None else member.reshape(-1)
+        if self.check_inputs:
+            self._check_layout(episode_id, num_episodes, member if self.is_ensemble else None, step_label)
         if self.is_ensemble:
             x = self.reward_network.inputs(tensordict).reshape(episode_id.numel(), -1)
-            rewards = self._step_rewards(x, None if member is None else member.reshape(-1))
+            rewards = self._step_rewards(x, member)
         else:
             if member is not None:
                 raise ValueError(

@@ -109,7 +109,14 @@ class RewardRelabel(Transform):
         net = self.reward_network
         if isinstance(net, RewardEnsemble):
             device = net.layers[0].weight.device
-            x = torch.cat([tensordict.get(key).to(device) for key in self.in_keys], dim=-1)
+            inputs = [tensordict.get(key, None) for key in self.in_keys]
+            missing = [key for key, value in zip(self.in_keys, inputs) if value is None]
+            if missing:
+                raise KeyError(
+                    f"RewardRelabel: the reward ensemble reads {', '.join(map(str, missing))}, which the batch "
+                    f"lacks. Entries present: {', '.join(sorted(map(str, tensordict.keys(True, True))))}."
+                )
+            x = torch.cat([value.to(device) for value in inputs], dim=-1)
             reward = net.reward(x)
         else:  # any module: on a selection of its in_keys (its own outputs stay out of the batch)
             param = next(net.parameters(), None) if isinstance(net, torch.nn.Module) else None
