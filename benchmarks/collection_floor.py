@@ -20,10 +20,10 @@ import torch
 from torchrl.collectors import Collector
 from torchrl.envs import ExplorationType, set_exploration_type
 
-from torchrl_sors.agent import TanhNormalSampler, make_sac
+from torchrl_sors.agents.sac import TanhNormalSampler, make_sac
 from torchrl_sors.config import EnvConfig, SACConfig
 from torchrl_sors.envs import make_env
-from torchrl_sors.lean_collector import LeanCollector
+from torchrl_sors.envs.lean_collector import LeanCollector
 
 
 def main() -> None:

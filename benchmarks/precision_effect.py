@@ -24,11 +24,11 @@ from omegaconf import OmegaConf
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_sors import PreferenceLoss, RewardEnsemble, TrajectoryPairSampler, episode_returns
-from torchrl_sors.checkpoint import latest_checkpoint, load_checkpoint
 from torchrl_sors.config import TrainConfig, apply_preset
-from torchrl_sors.diagnostics import kendall_tau
 from torchrl_sors.envs import make_env
-from torchrl_sors.heap import keep_freed_memory
+from torchrl_sors.rewards.diagnostics import kendall_tau
+from torchrl_sors.trainer.checkpoint import latest_checkpoint, load_checkpoint
+from torchrl_sors.trainer.heap import keep_freed_memory
 
 
 def main() -> None:

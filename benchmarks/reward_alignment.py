@@ -31,12 +31,11 @@ from pathlib import Path
 import torch
 from omegaconf import OmegaConf
 
-from torchrl_sors.checkpoint import latest_checkpoint
 from torchrl_sors.config import RewardSource, TrainConfig, apply_preset
-from torchrl_sors.diagnostics import kendall_tau
-from torchrl_sors.preference_loss import episode_returns
-from torchrl_sors.reward_sources import latest_episode_steps
+from torchrl_sors.objectives.ranking import episode_returns
+from torchrl_sors.rewards.diagnostics import kendall_tau, latest_episode_steps
 from torchrl_sors.trainer import Trainer
+from torchrl_sors.trainer.checkpoint import latest_checkpoint
 
 
 def _pearson(x: torch.Tensor, y: torch.Tensor) -> float:
@@ -62,8 +61,8 @@ def _trainer(run_dir: Path, tmp: Path) -> Trainer:
 @torch.no_grad()
 def alignment(trainer: Trainer, episodes: int) -> dict[str, float]:
     """Kendall tau of episode returns and step / within-episode correlations of r_theta with the dense reward."""
-    steps, episode_id, n = latest_episode_steps(trainer.sors_reward, trainer.storage, episodes)
-    learned = trainer.sors_reward.step_rewards(steps).double()
+    steps, episode_id, n = latest_episode_steps(trainer.reward, trainer.storage, episodes)
+    learned = trainer.reward.step_rewards(steps).double()
     true = steps["next", "dense_reward"].reshape(-1).double()
     learned_ret, true_ret = episode_returns(learned, episode_id, n), episode_returns(true, episode_id, n)
     length = torch.bincount(episode_id, minlength=n).double()
@@ -95,7 +94,7 @@ def main(argv=None) -> None:
         with tempfile.TemporaryDirectory() as tmp:
             trainer = _trainer(run_dir, Path(tmp))
             a = alignment(trainer, args.episodes)
-            trainer.reward_learner.close()
+            trainer.reward.learner.close()
         print(
             f"| {run_dir.name} | {trainer.env_steps} | {a['episodes']} | {a['steps']} | {a['tau']:.3f} "
             f"| {a['step_r']:.3f} | {a['within_r']:.3f} | {a['learned_mean']:.3f} / {a['learned_std']:.3f} "

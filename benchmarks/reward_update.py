@@ -25,8 +25,8 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_sors import PreferenceLoss, RewardEnsemble
-from torchrl_sors.heap import keep_freed_memory
-from torchrl_sors.onednn_reward import onednn_available
+from torchrl_sors.modules.onednn_kernel import onednn_available
+from torchrl_sors.trainer.heap import keep_freed_memory
 
 
 def make_sample(in_features: int, *, num_pairs=10, members=4, length=1000) -> TensorDict:

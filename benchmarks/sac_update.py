@@ -16,8 +16,8 @@ import time
 import torch
 from torchrl.envs import DoubleToFloat, GymEnv, TransformedEnv
 
-from torchrl_sors.agent import make_sac
-from torchrl_sors.compiled_sac import CompiledSACUpdate
+from torchrl_sors.agents.compiled_sac import CompiledSACUpdate
+from torchrl_sors.agents.sac import make_sac
 from torchrl_sors.config import SACConfig
 
 

@@ -4,7 +4,7 @@ import pytest
 import torch
 from torchrl.envs import ExplorationType, set_exploration_type
 
-from torchrl_sors.agent import TanhNormalSampler, make_sac
+from torchrl_sors.agents.sac import TanhNormalSampler, make_sac
 from torchrl_sors.config import EnvConfig, SACConfig
 from torchrl_sors.envs import make_env
 
@@ -36,8 +36,8 @@ def test_an_async_collector_worker_acts_with_the_weights_the_compiled_update_wri
 
     from torchrl.collectors import AsyncCollector
 
-    from torchrl_sors.compiled_sac import CompiledSACUpdate
-    from torchrl_sors.trainer import _worker_env
+    from torchrl_sors.agents.compiled_sac import CompiledSACUpdate
+    from torchrl_sors.trainer.loop import _worker_env
 
     cfg = EnvConfig(name="hopper", id="Hopper-v5")
     env = make_env(cfg, seed=0)

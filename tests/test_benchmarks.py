@@ -42,6 +42,7 @@ def test_reward_alignment_restores_a_sors_run_and_agrees_with_its_own_diagnostic
         sys.path.remove(str(BENCH))
     from tests.test_trainer import tiny_config
     from torchrl_sors.config import Algo
+    from torchrl_sors.rewards.diagnostics import reward_diagnostics
     from torchrl_sors.trainer import Trainer
 
     run_dir = tmp_path / "run"
@@ -54,10 +55,15 @@ def test_reward_alignment_restores_a_sors_run_and_agrees_with_its_own_diagnostic
     assert restored.env_steps == trainer.env_steps and restored.reward_updates == trainer.reward_updates
     # over the run's own Kendall window, the same tau as the trainer's diagnostic
     a = reward_alignment.alignment(restored, cfg.reward.kendall_episodes)
-    assert a["tau"] == trainer._reward_diagnostics()["reward/kendall_tau"]
-    index, episode_id, _ = trainer.pairs.latest_episodes(cfg.reward.kendall_episodes)
+    assert (
+        a["tau"]
+        == reward_diagnostics(trainer.reward, trainer.storage, cfg.reward.kendall_episodes)["reward/kendall_tau"]
+    )
+    index, episode_id, _ = trainer.reward.pairs.latest_episodes(cfg.reward.kendall_episodes)
     steps = trainer.storage[index]
-    learned = trainer.reward_net.reward(trainer.reward_net.inputs(steps)).reshape(-1).detach().double().numpy()
+    learned = (
+        trainer.reward.reward_net.reward(trainer.reward.reward_net.inputs(steps)).reshape(-1).detach().double().numpy()
+    )
     true = steps["next", "dense_reward"].reshape(-1).double().numpy()
     assert a["steps"] == len(true) and np.isclose(a["step_r"], np.corrcoef(learned, true)[0, 1])
     ids = episode_id.numpy()
@@ -65,7 +71,7 @@ def test_reward_alignment_restores_a_sors_run_and_agrees_with_its_own_diagnostic
     within = np.corrcoef(learned - means[0][ids], true - means[1][ids])[0, 1]
     assert np.isclose(a["within_r"], within)
     restored.reward_learner.close()
-    trainer.reward_learner.close()
+    trainer.reward.learner.close()
     assert {p: p.stat().st_mtime_ns for p in run_dir.rglob("*")} == files  # the run dir is only read
     # the command line prints one row per run, and refuses a run without a learned reward
     out = run("reward_alignment.py", str(run_dir), "--episodes", "5")

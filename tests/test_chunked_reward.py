@@ -3,7 +3,7 @@ import torch
 
 from tests.test_preference_loss import tiny_batch
 from torchrl_sors import PreferenceLoss, RewardEnsemble
-from torchrl_sors.chunked_reward import chunked_member_rewards
+from torchrl_sors.modules.chunked_kernel import chunked_member_rewards
 
 
 def _grads(net, rewards, weight):

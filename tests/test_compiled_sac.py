@@ -4,8 +4,8 @@ import pytest
 import torch
 from torchrl.envs import DoubleToFloat, GymEnv, TransformedEnv
 
-from torchrl_sors.agent import make_sac
-from torchrl_sors.compiled_sac import METRICS, CompiledSACUpdate
+from torchrl_sors.agents.compiled_sac import METRICS, CompiledSACUpdate
+from torchrl_sors.agents.sac import make_sac
 from torchrl_sors.config import SACConfig
 
 

@@ -4,7 +4,7 @@ import pytest
 import torch
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from torchrl_sors.agent import make_sac
+from torchrl_sors.agents.sac import make_sac
 from torchrl_sors.config import EnvConfig, SACConfig
 from torchrl_sors.envs import make_env
 
@@ -75,7 +75,7 @@ def _compare_compiled_fused_losses():
 def test_fused_refuses_a_loss_it_does_not_reproduce():
     from torchrl.objectives import SACLoss
 
-    from torchrl_sors.fused_sac import FusedSACLoss
+    from torchrl_sors.agents.sac_losses import FusedSACLoss
 
     env = make_env(EnvConfig(name="x", id="Hopper-v5"), seed=0)
     actor, loss, *_ = make_sac(env, SACConfig(hidden_sizes=[32], qvalue_lr=1e-3, impl="torchrl"), reward_key="reward")

@@ -6,10 +6,10 @@ from torchrl.collectors import Collector
 from torchrl.envs import ExplorationType, GymEnv, TransformedEnv
 
 from tests.test_trainer import tiny_config
-from torchrl_sors.agent import TanhNormalSampler, make_sac
+from torchrl_sors.agents.sac import TanhNormalSampler, make_sac
 from torchrl_sors.config import Algo, EnvConfig, SACConfig
 from torchrl_sors.envs import make_env
-from torchrl_sors.lean_collector import LeanCollector, unsupported
+from torchrl_sors.envs.lean_collector import LeanCollector, unsupported
 from torchrl_sors.trainer import Trainer
 
 

@@ -13,8 +13,8 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from tests.random_episodes import random_hopper_batches
 from tests.test_preference_loss import _pair_accuracy, _predicted_returns
 from torchrl_sors import PreferenceLoss, RewardEnsemble, TrajectoryPairSampler, bradley_terry_loss
-from torchrl_sors.group_sampler import TrajectoryGroupSampler
-from torchrl_sors.preference_loss import plackett_luce_loss
+from torchrl_sors.data.group_sampler import TrajectoryGroupSampler
+from torchrl_sors.objectives.ranking import plackett_luce_loss
 
 
 def brute_force_nll(scores: torch.Tensor, true: torch.Tensor) -> torch.Tensor:

@@ -112,10 +112,10 @@ def test_issue19_item15_csv_is_always_on():
     assert LoggerConfig(backends=["tensorboard"]).backends == ["csv", "tensorboard"]  # as config.yaml saves it
 
 
-def test_issue19_item14_readme_run_directory_listing_names_what_a_run_writes(smoke_run):
-    """Every entry and CSV a smoke run writes is in the README's RUN_DIR listing, checkpoint names
+def test_issue19_item14_run_directory_listing_names_what_a_run_writes(smoke_run):
+    """Every entry and CSV a smoke run writes is in the docs' RUN_DIR listing, checkpoint names
     as they are written (zero-padded)."""
-    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    readme = (Path(__file__).parents[1] / "docs" / "run_directory.md").read_text()
     listing = readme.split("    RUN_DIR/\n", 1)[1].split("\n\n", 1)[0]
     words = set(re.findall(r"[\w.]+", listing))
     run_dir, _ = smoke_run

@@ -4,7 +4,7 @@ import torch
 from tests.test_chunked_reward import PRESET_SHAPES, _grads, check_bf16_close_to_fp32, check_equals_autograd
 from tests.test_preference_loss import tiny_batch
 from torchrl_sors import PreferenceLoss, RewardEnsemble
-from torchrl_sors.onednn_reward import onednn_available, onednn_member_rewards
+from torchrl_sors.modules.onednn_kernel import onednn_available, onednn_member_rewards
 
 pytestmark = pytest.mark.skipif(not onednn_available(), reason="this PyTorch build has no oneDNN linear + tanh")
 
@@ -21,7 +21,8 @@ def test_bf16_close_to_fp32():
 
 @pytest.mark.parametrize(
     "member",
-    [None, [0, 0, 0, 0, 0, 1, 1, 1, 2, 2, 2], [2, 2, 0, 0, 0, 1, 1, 1, 0, 2, 2]],  # shared, in order, shuffled
+    # shared, in order, out of order (one member per pair: PreferenceLoss refuses a pair split between members)
+    [None, [0, 0, 0, 0, 0, 1, 1, 1, 2, 2, 2], [2, 2, 2, 2, 2, 0, 0, 0, 1, 1, 1]],
 )
 def test_every_kernel_gives_the_same_preference_loss(member):
     torch.manual_seed(2)

@@ -3,7 +3,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 
-import torchrl_sors.pair_sampler as pair_sampler_module
+import torchrl_sors.data.pair_sampler as pair_sampler_module
 from torchrl_sors import TrajectoryPairSampler
 
 
@@ -456,7 +456,7 @@ def _trajectory(traj_id, counts, *, done_last=False, reward=1.0):
 
 
 def test_issue19_item7_guarded_refusals_write_nothing_and_later_writes_work():
-    from torchrl_sors.episode_index import FlatSteps
+    from torchrl_sors.data.episode_index import FlatSteps
 
     storage = LazyTensorStorage(100)
     sac_rb = TensorDictReplayBuffer(storage=storage, batch_size=4, transform=FlatSteps())
@@ -493,7 +493,7 @@ def test_issue19_item7_a_refused_write_never_stitches_an_episode(guarded):
     """Trajectory 5 loses steps 2-3 to a refused write; its steps 4-5 must not complete it."""
     storage = LazyTensorStorage(100)
     if guarded:  # refused before the write
-        from torchrl_sors.episode_index import FlatSteps
+        from torchrl_sors.data.episode_index import FlatSteps
 
         sac_rb = TensorDictReplayBuffer(storage=storage, transform=FlatSteps())
     else:  # refused by the sampler, after TorchRL stored it
@@ -527,7 +527,7 @@ def test_issue19_item7_collector_with_replay_buffer_and_a_batched_env():
     """TorchRL's Collector(..., replay_buffer=rb) extends rb with [num_envs, T] rollouts."""
     from torchrl.collectors import Collector
 
-    from torchrl_sors.episode_index import FlatSteps
+    from torchrl_sors.data.episode_index import FlatSteps
 
     torch.manual_seed(0)
     storage = LazyTensorStorage(10_000)

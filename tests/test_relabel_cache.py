@@ -82,13 +82,13 @@ def test_the_trainer_gives_the_agent_the_current_reward_of_every_row(tmp_path, c
     cfg.reward.concurrent = concurrent
     trainer = Trainer(cfg, tmp_path)
     trainer.train()
-    assert trainer.reward_updates > 0 and trainer.relabel_cache is not None
+    assert trainer.reward_updates > 0 and trainer.reward.relabel_cache is not None
     for _ in range(3):
-        batch = trainer._agent_batch(512)
-        torch.testing.assert_close(batch[KEY], _fresh(trainer.reward_net, batch), rtol=0, atol=1e-6)
+        batch = trainer._agent_sample(512)
+        torch.testing.assert_close(batch[KEY], _fresh(trainer.reward.reward_net, batch), rtol=0, atol=1e-6)
     draws = trainer.sac_updates * cfg.sac.batch_size + 3 * 512
-    assert trainer.relabel_cache.computed_rows < draws
-    trainer.reward_learner.close()
+    assert trainer.reward.relabel_cache.computed_rows < draws
+    trainer.reward.learner.close()
 
 
 def test_relabel_cache_false_relabels_in_the_buffer(tmp_path):
@@ -96,6 +96,6 @@ def test_relabel_cache_false_relabels_in_the_buffer(tmp_path):
     cfg.total_steps, cfg.reward.relabel_cache = 600, False
     trainer = Trainer(cfg, tmp_path)
     trainer.train()
-    assert trainer.relabel_cache is None
+    assert trainer.reward.relabel_cache is None
     batch = trainer.sac_rb.sample(batch_size=64)
-    torch.testing.assert_close(batch[KEY], _fresh(trainer.reward_net, batch), rtol=0, atol=0)
+    torch.testing.assert_close(batch[KEY], _fresh(trainer.reward.reward_net, batch), rtol=0, atol=0)

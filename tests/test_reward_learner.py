@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_sors import PreferenceLoss, RewardEnsemble
-from torchrl_sors.reward_learner import RewardLearner
+from torchrl_sors.rewards.reward_learner import RewardLearner
 
 
 def pair_samples(seed):

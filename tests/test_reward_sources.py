@@ -4,9 +4,10 @@ import pytest
 import torch
 
 from tests.test_trainer import tiny_config
-from torchrl_sors.checkpoint import latest_checkpoint
 from torchrl_sors.config import Agent, RewardConfig, RewardSource, run_label
-from torchrl_sors.trainer import REWARD_KEY, Trainer
+from torchrl_sors.rewards import REWARD_SOURCES
+from torchrl_sors.trainer import Trainer
+from torchrl_sors.trainer.checkpoint import latest_checkpoint
 
 COMBOS = [(source, agent) for source in RewardSource for agent in Agent]
 
@@ -27,9 +28,9 @@ def test_every_reward_source_and_agent_trains_checkpoints_and_resumes(tmp_path, 
     learned = source in (RewardSource.sors, RewardSource.rrd)
     assert (trainer.reward_updates > 0) == learned
     assert latest_checkpoint(tmp_path / "checkpoints") is not None
-    batch = trainer._agent_batch(8)  # what the agent is given
-    assert ("next", REWARD_KEY[source]) in batch.keys(True)  # what the agent reads is in its batches
-    assert torch.isfinite(batch["next", REWARD_KEY[source]]).all()
+    batch = trainer._agent_sample(8)  # what the agent is given
+    assert ("next", REWARD_SOURCES[source].key) in batch.keys(True)  # what the agent reads is in its batches
+    assert torch.isfinite(batch["next", REWARD_SOURCES[source].key]).all()
     if source == RewardSource.ircr:  # normalised returns of complete episodes
         guidance = batch["next", "guidance_reward"]
         assert ((guidance >= 0) & (guidance <= 1)).all()
@@ -43,7 +44,7 @@ def test_every_reward_source_and_agent_trains_checkpoints_and_resumes(tmp_path, 
 
 
 def test_a_checkpoint_of_another_source_or_agent_is_refused(tmp_path):
-    from torchrl_sors.checkpoint import CheckpointError
+    from torchrl_sors.trainer.checkpoint import CheckpointError
 
     Trainer(_cfg(RewardSource.delayed, Agent.td3), tmp_path).train()
     with pytest.raises(CheckpointError, match="reward=delayed agent=td3 .* not reward=delayed agent=sac"):
@@ -65,7 +66,7 @@ def test_the_agent_reads_its_source_s_reward_and_nothing_else(tmp_path, source):
     trainer = Trainer(cfg, tmp_path)
     trainer.train()
     clean_sample = trainer.sac_rb.sample
-    read = REWARD_KEY[source]
+    read = REWARD_SOURCES[source].key
 
     def poisoned(keys):
         def sample(**kwargs):
@@ -77,22 +78,22 @@ def test_the_agent_reads_its_source_s_reward_and_nothing_else(tmp_path, source):
         return sample
 
     trainer.sac_rb.sample = poisoned({"learned_reward", "reward", "dense_reward", "guidance_reward"} - {read})
-    trainer._update_sac()
+    trainer.agent.update_round(trainer._agent_sample)
     trainer.sac_rb.sample = poisoned([read])
     with pytest.raises(FloatingPointError, match="non-finite SAC loss"):
-        trainer._update_sac()
+        trainer.agent.update_round(trainer._agent_sample)
 
 
 def test_listwise_groups_train_through_the_trainer(tmp_path):
     """reward.group_size=4: groups of 4 episodes and the Plackett-Luce loss, the same schedule."""
-    from torchrl_sors.group_sampler import TrajectoryGroupSampler
+    from torchrl_sors.data.group_sampler import TrajectoryGroupSampler
 
     cfg = tiny_config()
     cfg.reward.group_size = 4
     trainer = Trainer(cfg, tmp_path)
     trainer.train()
-    assert isinstance(trainer.pairs, TrajectoryGroupSampler) and trainer.pairs.group_size == 4
-    assert trainer.reward_learner.loss.group_size == 4
+    assert isinstance(trainer.reward.pairs, TrajectoryGroupSampler) and trainer.reward.pairs.group_size == 4
+    assert trainer.reward.learner.loss.group_size == 4
     assert trainer.reward_updates > 0 and trainer.sac_updates > 0
     assert 0.0 <= trainer._metrics["reward/accuracy"] <= 1.0
     with pytest.raises(ValueError, match="group_size=1 must be an integer >= 2"):

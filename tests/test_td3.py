@@ -5,8 +5,8 @@ import torch
 from torchrl.envs import DoubleToFloat, GymEnv, TransformedEnv
 
 from tests.test_trainer import tiny_config
+from torchrl_sors.agents.td3 import TD3Agent
 from torchrl_sors.config import Agent, EnvConfig, Preset, RewardSource, SACConfig, TD3Config, TrainConfig, apply_preset
-from torchrl_sors.td3_agent import TD3Agent
 from torchrl_sors.trainer import Trainer
 
 

@@ -3,9 +3,9 @@
 import pytest
 import torch
 
-from torchrl_sors.checkpoint import latest_checkpoint
 from torchrl_sors.config import Algo, EnvConfig, LoggerConfig, RewardConfig, SACConfig, TrainConfig, apply_preset
 from torchrl_sors.trainer import NonFiniteError, Trainer
+from torchrl_sors.trainer.checkpoint import latest_checkpoint
 
 
 def tiny_config(**overrides):
@@ -28,7 +28,7 @@ def tiny_config(**overrides):
 def test_non_finite_reward_stops_the_run_naming_quantity_and_step(tmp_path):
     trainer = Trainer(tiny_config(), tmp_path)
     with torch.no_grad():
-        trainer.reward_net.head[0, 0] = float("nan")
+        trainer.reward.reward_net.head[0, 0] = float("nan")
     with pytest.raises(NonFiniteError, match=r"env step 500: .*non-finite"):
         trainer.train()
     assert latest_checkpoint(tmp_path / "checkpoints") is None  # nothing written after the failure
@@ -39,7 +39,7 @@ def test_baselines_train_on_their_reward_without_a_reward_model(tmp_path, algo):
     trainer = Trainer(tiny_config(algo=algo), tmp_path)
     assert not hasattr(trainer, "reward_net")
     expected = {Algo.sac: ("next", "reward"), Algo.sac_dense: ("next", "dense_reward")}[algo]
-    assert expected in trainer.sac_loss.in_keys
+    assert expected in trainer.agent.loss.in_keys
     trainer.train()
     assert trainer.sac_updates == 2 * (1000 - 500) // 50 + 2  # a round every 50 steps from step 500
     assert trainer.reward_updates == 0
@@ -61,9 +61,9 @@ def test_pair_samples_hold_what_the_pair_buffer_gives_for_the_keys_the_loss_read
     trainer = Trainer(tiny_config(), tmp_path)
     trainer.train()
     torch.manual_seed(3)
-    full = trainer.pair_rb.sample()
+    full = trainer.reward.pair_rb.sample()
     torch.manual_seed(3)
-    lean = trainer.reward_learner.sample()
+    lean = trainer.reward.learner.sample()
     assert set(lean.keys()) == {"observation", "action", "episode_id", "episode_return", "pair_label", "member_id"}
     for key in lean.keys():  # noqa: SIM118 (a TensorDict iterates over its keys only via keys())
         torch.testing.assert_close(lean[key], full[key], rtol=0, atol=0)
@@ -94,8 +94,8 @@ def test_parallel_envs_keep_the_episode_bookkeeping_right(tmp_path):
         whole += bool(
             steps[0] == 0 and (steps == torch.arange(len(steps))).all() and data["next", "done"][traj == t].any()
         )
-    assert trainer.pairs.num_episodes == whole > 10
-    sample = trainer.pair_rb.sample()
+    assert trainer.reward.pairs.num_episodes == whole > 10
+    sample = trainer.reward.pair_rb.sample()
     for e in range(int(sample["episode_id"].max()) + 1):
         episode = sample[sample["episode_id"] == e]
         assert (episode["step_count"].reshape(-1) == torch.arange(episode.numel())).all()
@@ -107,22 +107,22 @@ def test_concurrent_reward_rounds_keep_the_schedule_one_round_stale(tmp_path):
     cfg.reward.concurrent = True
     trainer = Trainer(cfg, tmp_path)
     trainer.train()
-    learner = trainer.reward_learner
+    learner = trainer.reward.learner
     # round 1 (step 500) is waited for, round 2 (step 1000) runs beside SAC and is still uncollected
     assert trainer.reward_updates == 3 and learner.pending
     assert trainer.sac_updates == 2 * 11  # SAC starts at the first round, as in the plain schedule
-    assert trainer.reward_net is not learner.trained_net
-    before = [p.clone() for p in trainer.reward_net.parameters()]
+    assert trainer.reward.reward_net is not learner.trained_net
+    before = [p.clone() for p in trainer.reward.reward_net.parameters()]
     assert learner.collect()["steps"] == 3
-    for p, q, b in zip(trainer.reward_net.parameters(), learner.trained_net.parameters(), before):
+    for p, q, b in zip(trainer.reward.reward_net.parameters(), learner.trained_net.parameters(), before):
         assert torch.equal(p, q) and not torch.equal(p, b)
 
     cfg = tiny_config()
     cfg.total_steps, cfg.reward.concurrent = 1500, True
     resumed = Trainer(cfg, tmp_path)  # the checkpoint at 1000 holds round 2, finished and uncollected
-    assert resumed.env_steps == 1000 and resumed.reward_learner.pending
+    assert resumed.env_steps == 1000 and resumed.reward.learner.pending
     resumed.train()
-    assert resumed.reward_updates == 6 and resumed.reward_learner.pending  # round 2 collected at 1500
+    assert resumed.reward_updates == 6 and resumed.reward.learner.pending  # round 2 collected at 1500
 
 
 def test_default_threads_share_the_cores_between_jobs_and_training_threads(monkeypatch):
@@ -144,7 +144,7 @@ def test_reward_kernel_is_validated_and_reaches_the_loss(tmp_path):
     cfg = tiny_config()
     cfg.reward.kernel, cfg.reward.chunk_size = "chunked", 64
     trainer = Trainer(cfg, tmp_path)
-    loss = trainer.reward_learner.loss
+    loss = trainer.reward.learner.loss
     assert (loss.kernel, loss.chunk_size) == ("chunked", 64)
 
 
@@ -162,18 +162,18 @@ def test_training_twice_never_stitches_an_open_episode_to_a_new_one(tmp_path):
     cfg.total_steps, cfg.warmup_steps, cfg.buffer_size = 100, 400, 2000  # the first run only collects
     trainer = Trainer(cfg, tmp_path)
     trainer.train()
-    assert trainer.pairs._open, "an episode was open when the first collector stopped"
-    first_ids = set(trainer.pairs._open)
+    assert trainer.reward.pairs._open, "an episode was open when the first collector stopped"
+    first_ids = set(trainer.reward.pairs._open)
     trainer.cfg.total_steps = 1000
     trainer.train()
     data = trainer.storage[: len(trainer.storage)]
     reused = first_ids & set(data["collector", "traj_ids"][100:].tolist())
     assert reused, "the second collector handed out an id that was open at the end of the first"
-    index, episode_id, returns = trainer.pairs.latest_episodes(10**6)
+    index, episode_id, returns = trainer.reward.pairs.latest_episodes(10**6)
     steps = trainer.storage[index]
     for e in range(int(episode_id.max()) + 1):
         assert _whole(steps[episode_id == e]), f"episode {e} of the pair sampler is not one whole episode"
-    assert trainer.pairs.num_episodes == int(episode_id.max()) + 1 > 10
+    assert trainer.reward.pairs.num_episodes == int(episode_id.max()) + 1 > 10
 
 
 def test_paper_preset_labels_and_loss_use_the_same_discounted_return(tmp_path):
@@ -182,9 +182,9 @@ def test_paper_preset_labels_and_loss_use_the_same_discounted_return(tmp_path):
     cfg = tiny_config(preset="paper")
     cfg.total_steps = 600
     trainer = Trainer(cfg, tmp_path)
-    assert trainer.pairs.discount == trainer.reward_learner.loss.discount == 0.99
+    assert trainer.reward.pairs.discount == trainer.reward.learner.loss.discount == 0.99
     trainer.train()
-    sample = trainer.pair_rb.sample()
+    sample = trainer.reward.pair_rb.sample()
     for e in range(int(sample["episode_id"].max()) + 1):
         ep = sample[sample["episode_id"] == e]
         reward = ep["next", "reward"].reshape(-1).double()
@@ -202,14 +202,16 @@ def test_paper_preset_labels_and_loss_use_the_same_discounted_return(tmp_path):
 def test_sac_updates_read_the_reward_of_their_algo(tmp_path, algo, read, impl):
     """The SAC updates (compiled, the default, and fused) must read learned_reward, reward or
     dense_reward; NaN in the other keys must not reach them, NaN in their own key must (issue 10.10)."""
-    from torchrl_sors.fused_sac import FusedSACLoss
+    from torchrl_sors.agents.sac_losses import FusedSACLoss
 
     cfg = tiny_config(algo=algo)
     cfg.total_steps, cfg.sac.impl = 600, impl
     trainer = Trainer(cfg, tmp_path)
     trainer.train()
-    assert isinstance(trainer.update_loss, FusedSACLoss) and (trainer.sac_step is not None) == (impl == "compiled")
-    clean_batch = trainer._agent_batch  # the buffer's sample, relabelled (by the cache under sors)
+    assert isinstance(trainer.agent.update_loss, FusedSACLoss) and (trainer.agent.step is not None) == (
+        impl == "compiled"
+    )
+    clean_batch = trainer._agent_sample  # the buffer's sample, relabelled (by the cache under sors)
 
     def poisoned(keys):
         def sample(batch_size):
@@ -221,13 +223,13 @@ def test_sac_updates_read_the_reward_of_their_algo(tmp_path, algo, read, impl):
         return sample
 
     others = {"learned_reward", "reward", "dense_reward"} - {read}
-    trainer._agent_batch = poisoned(others)
+    trainer._agent_sample = poisoned(others)
     before = trainer.sac_updates
-    trainer._update_sac()  # finite: the poisoned keys are not read
+    trainer.agent.update_round(trainer._agent_sample)  # finite: the poisoned keys are not read
     assert trainer.sac_updates == before + cfg.sac.updates_per_round
-    trainer._agent_batch = poisoned([read])
+    trainer._agent_sample = poisoned([read])
     with pytest.raises(FloatingPointError, match="non-finite SAC loss"):
-        trainer._update_sac()
+        trainer.agent.update_round(trainer._agent_sample)
 
 
 def _assert_same(a, b, path="state"):
@@ -252,14 +254,14 @@ def test_resume_round_trip_restores_every_piece_and_continues_identically(tmp_pa
     sampler and RNG states are equal, and both go on equal for more updates (issue 10.11)."""
     import shutil
 
-    from torchrl_sors.checkpoint import load_checkpoint, rng_state, set_rng_state
+    from torchrl_sors.trainer.checkpoint import load_checkpoint, rng_state, set_rng_state
 
     cfg = tiny_config()
     cfg.reward.concurrent = concurrent
     first = Trainer(cfg, tmp_path / "a")
     first.train()
     saved = load_checkpoint(latest_checkpoint(tmp_path / "a" / "checkpoints"))
-    first.pairs.drop_open_episodes()  # what a resumed run does: its env restarts
+    first.reward.pairs.drop_open_episodes()  # what a resumed run does: its env restarts
     expected = first.state_dict()
     shutil.copytree(tmp_path / "a" / "checkpoints", tmp_path / "b" / "checkpoints")
     second = Trainer(cfg, tmp_path / "b")
@@ -268,20 +270,20 @@ def test_resume_round_trip_restores_every_piece_and_continues_identically(tmp_pa
     for state in (expected, got):
         state.pop("wall"), state.pop("rng")
     _assert_same(expected, got)
-    assert torch.equal(second.sac_loss.log_alpha, first.sac_loss.log_alpha)  # the temperature
+    assert torch.equal(second.agent.loss.log_alpha, first.agent.loss.log_alpha)  # the temperature
     if concurrent:
-        assert second.pairs.generator is not None
-        assert torch.equal(second.pairs.generator.get_state(), first.pairs.generator.get_state())
+        assert second.reward.pairs.generator is not None
+        assert torch.equal(second.reward.pairs.generator.get_state(), first.reward.pairs.generator.get_state())
 
     rng = rng_state()
     for trainer in (first, second):  # the same further updates from the same RNG state
         set_rng_state(rng)
-        trainer._update_reward()
-        trainer._update_sac()
-        trainer.reward_learner.wait()
+        trainer.reward.update(0, trainer.reward.update_every)
+        trainer.agent.update_round(trainer._agent_sample)
+        trainer.reward.learner.wait()
     for name in ("sac_loss", "sac_optim", "reward_learner", "pair_sampler"):
         _assert_same(first.state_dict()[name], second.state_dict()[name], name)
-    first.reward_learner.close(), second.reward_learner.close()
+    first.reward.learner.close(), second.reward.learner.close()
 
 
 def test_issue19_item10_evaluation_after_a_resume_equals_the_uninterrupted_runs(tmp_path):
@@ -297,13 +299,13 @@ def test_issue19_item10_evaluation_after_a_resume_equals_the_uninterrupted_runs(
     for _ in range(2):  # two more evaluations each: the same start states and returns
         first._evaluate(), second._evaluate()
         assert first._last_eval == second._last_eval
-    first.reward_learner.close(), second.reward_learner.close()
+    first.reward.learner.close(), second.reward.learner.close()
 
 
 def test_issue19_item9_a_failed_checkpoint_write_names_the_cause_and_keeps_the_previous_one(tmp_path):
     import resource
 
-    from torchrl_sors.checkpoint import CheckpointError, load_checkpoint
+    from torchrl_sors.trainer.checkpoint import CheckpointError, load_checkpoint
 
     trainer = Trainer(tiny_config(), tmp_path)
     trainer.train()
@@ -322,7 +324,7 @@ def test_issue19_item9_a_failed_checkpoint_write_names_the_cause_and_keeps_the_p
     assert latest_checkpoint(root).name == "step_000001000"
     assert load_checkpoint(latest_checkpoint(root))["env_steps"] == 1000
     assert sorted(p.name for p in root.iterdir()) == ["latest", "step_000000500", "step_000001000"]  # no leftovers
-    trainer.reward_learner.close()
+    trainer.reward.learner.close()
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
@@ -347,14 +349,14 @@ def test_async_collection_keeps_the_schedule_and_whole_episodes_and_follows_the_
     trainer = Trainer(cfg, tmp_path)
     trainer.train()
     assert trainer.env_steps == 1000 and trainer.reward_updates == 6 and trainer.sac_updates == 2 * 11
-    index, episode_id, _ = trainer.pairs.latest_episodes(10**6)
+    index, episode_id, _ = trainer.reward.pairs.latest_episodes(10**6)
     steps = trainer.storage[index]
     for e in range(int(episode_id.max()) + 1):
         assert _whole(steps[episode_id == e])
     # the compiled update writes into the parameters the worker reads
-    actor_params = list(trainer.collect_policy.actor_net.parameters())
+    actor_params = list(trainer.agent.collect_policy.actor_net.parameters())
     assert all(p.is_shared() for p in actor_params)
-    bound = trainer.sac_step._params[: len(actor_params)]
+    bound = trainer.agent.step._params[: len(actor_params)]
     assert all(b.data_ptr() == p.data_ptr() for b, p in zip(bound, actor_params))
     with pytest.raises(ValueError, match="num_envs=1"):
         tiny_config(async_collection=True, env=EnvConfig(name="hopper", id="Hopper-v5", num_envs=2))

@@ -58,11 +58,11 @@ def test_trainer_stores_truncated_episodes_as_complete_unterminated_and_fully_pa
 
     # (b) Truncated episodes are complete episodes for the pair sampler, with all their steps.
     episodes = _episodes(steps)
-    assert trainer.pairs.num_episodes == len(episodes) == int(done.sum())
+    assert trainer.reward.pairs.num_episodes == len(episodes) == int(done.sum())
     lengths = torch.tensor([e.numel() for e in episodes])
     ends_cut = torch.stack([cut[e[-1]] for e in episodes])
     assert (lengths[ends_cut] == MAX_STEPS).all() and (lengths <= MAX_STEPS).all()
-    pairs = trainer.pair_rb.sample()
+    pairs = trainer.reward.pair_rb.sample()
     episode_id = pairs["episode_id"]
     last = torch.cat([(episode_id == i).nonzero()[-1] for i in range(int(episode_id.max()) + 1)])  # end steps
     sampled_cut = pairs["next", "truncated"].reshape(-1)[last] & ~pairs["next", "terminated"].reshape(-1)[last]
@@ -79,12 +79,12 @@ def test_trainer_stores_truncated_episodes_as_complete_unterminated_and_fully_pa
     torch.testing.assert_close(label_return, dense_return, rtol=1e-5, atol=1e-4)
 
     # SAC bootstraps through truncations: both losses read ("next", "terminated"), not "done".
-    loss = trainer.sac_loss
+    loss = trainer.agent.loss
     assert loss.tensor_keys.terminated == loss.value_estimator.tensor_keys.terminated == "terminated"
     batch = steps[cut.nonzero().squeeze(-1)]
     with torch.no_grad():
-        batch["next", "learned_reward"] = trainer.reward_net.reward(trainer.reward_net.inputs(batch))
-    for compute in (trainer.update_loss, trainer.sac_loss):  # FusedSACLoss, TorchRL's SACLoss
+        batch["next", "learned_reward"] = trainer.reward.reward_net.reward(trainer.reward.reward_net.inputs(batch))
+    for compute in (trainer.agent.update_loss, trainer.agent.loss):  # FusedSACLoss, TorchRL's SACLoss
 
         def q_loss(data, compute=compute):
             torch.manual_seed(0)

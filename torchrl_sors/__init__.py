@@ -1,17 +1,18 @@
 """torchrl_sors: Self-supervised Online Reward Shaping (SORS) as TorchRL components."""
 
-from torchrl_sors.chunked_reward import chunked_member_rewards
-from torchrl_sors.delayed_reward import DelayedReward
-from torchrl_sors.episode_index import CompleteEpisodes, EpisodeIndex, FlatSteps
-from torchrl_sors.group_sampler import TrajectoryGroupSampler
-from torchrl_sors.ircr import EpisodeStepSampler, GuidanceReward
-from torchrl_sors.pair_sampler import TrajectoryPairSampler
-from torchrl_sors.preference_loss import PreferenceLoss, bradley_terry_loss, episode_returns, plackett_luce_loss
-from torchrl_sors.relabel_cache import RelabelCache
-from torchrl_sors.reward_ensemble import REWARD_PRESETS, RewardEnsemble
-from torchrl_sors.reward_learner import RewardLearner
-from torchrl_sors.reward_relabel import RewardRelabel
-from torchrl_sors.rrd import EpisodeSubsetSampler, ReturnDecompositionLoss
+from torchrl_sors.data.episode_index import CompleteEpisodes, EpisodeIndex, FlatSteps
+from torchrl_sors.data.group_sampler import TrajectoryGroupSampler
+from torchrl_sors.data.guidance_reward import EpisodeStepSampler, GuidanceReward
+from torchrl_sors.data.pair_sampler import TrajectoryPairSampler
+from torchrl_sors.data.relabel_cache import RelabelCache
+from torchrl_sors.data.reward_relabel import RewardRelabel
+from torchrl_sors.envs.delayed_reward import DelayedReward
+from torchrl_sors.modules.chunked_kernel import chunked_member_rewards
+from torchrl_sors.modules.reward_ensemble import REWARD_PRESETS, RewardEnsemble
+from torchrl_sors.objectives.preference_loss import PreferenceLoss
+from torchrl_sors.objectives.ranking import bradley_terry_loss, episode_returns, plackett_luce_loss
+from torchrl_sors.objectives.return_decomposition import EpisodeSubsetSampler, ReturnDecompositionLoss
+from torchrl_sors.rewards.reward_learner import RewardLearner
 
 __version__ = "0.1.0"
 

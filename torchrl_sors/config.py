@@ -17,8 +17,8 @@ from enum import Enum
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from torchrl_sors.onednn_reward import native_bf16_matmul, onednn_available
-from torchrl_sors.preference_loss import KERNELS
+from torchrl_sors.modules.onednn_kernel import native_bf16_matmul, onednn_available
+from torchrl_sors.objectives.preference_loss import KERNELS
 
 __all__ = [
     "Algo",

@@ -26,7 +26,6 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
-from torchrl_sors.checkpoint import CheckpointError, latest_checkpoint
 from torchrl_sors.config import (
     TrainConfig,
     apply_preset,
@@ -36,6 +35,7 @@ from torchrl_sors.config import (
     register_configs,
     run_label,
 )
+from torchrl_sors.trainer.checkpoint import CheckpointError, latest_checkpoint
 
 CONF_DIR = str(Path(__file__).resolve().parent / "conf")  # shipped in the wheel (package data)
 ENV_CHOICES = sorted(p.stem for p in (Path(CONF_DIR) / "env").glob("*.yaml"))
@@ -211,11 +211,11 @@ def main(cfg: DictConfig) -> None:
 
     train_cfg, run_dir = resolve_config(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
-    OmegaConf.save(OmegaConf.structured(train_cfg), run_dir / "config.yaml")
     try:
         trainer = Trainer(train_cfg, run_dir)
     except CheckpointError as err:
         _fail(f"cannot resume from {run_dir}: {err}")
+    OmegaConf.save(OmegaConf.structured(train_cfg), run_dir / "config.yaml")  # a refused resume keeps the old
 
     def request_stop(signum, frame):
         trainer.stop_signal = signum

@@ -1,0 +1,103 @@
+"""Storage-layout helpers shared by :class:`~torchrl_sors.FlatSteps` and :class:`~torchrl_sors.EpisodeIndex`.
+
+Private: the one read of stored rows, the grouping of a write's steps by trajectory id, the check
+that a write's steps can be tracked as episodes, and the messages of refused layouts.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey, unravel_key
+from torchrl.data.replay_buffers import Storage
+
+
+def _read(storage: Storage, index: torch.Tensor, keys: list, owner: str = "EpisodeIndex") -> TensorDictBase:
+    """Reads only ``keys`` of the rows ``index`` (not every stored entry), on the CPU."""
+    data = getattr(storage, "_storage", None)  # the TensorDict of Lazy(Tensor|Memmap)Storage
+    try:
+        if isinstance(data, TensorDictBase):
+            return data.select(*keys)[index].to("cpu")
+        return storage[index].select(*keys).to("cpu")
+    except KeyError as err:
+        raise KeyError(
+            f"{owner} needs the entries {keys} in the stored data ({err}). Trajectory "
+            "ids come from a Collector (track_traj_ids=True, the default) or can be written by hand; "
+            "set traj_key=/done_key=/reward_key= if yours are named otherwise."
+        ) from None
+
+
+def _stores(storage: Storage, key: NestedKey) -> bool:
+    """Whether the (already written) storage holds the entry ``key``."""
+    data = getattr(storage, "_storage", None)
+    if isinstance(data, TensorDictBase):
+        return unravel_key(key) in data.keys(True, True)
+    return False
+
+
+class _Groups(NamedTuple):
+    """The rows of one write grouped by trajectory id (each group in write order)."""
+
+    uniq: torch.Tensor  # [G] the trajectory ids, sorted
+    order: torch.Tensor  # [n] the rows, group after group
+    counts: torch.Tensor  # [G] rows per group
+    first: torch.Tensor  # [n] bool, over `order`: the group's first row
+    last: torch.Tensor  # [n] bool, over `order`: the group's last row
+
+
+def _group_steps(traj: torch.Tensor) -> _Groups:
+    uniq, inverse = torch.unique(traj, return_inverse=True)
+    order = torch.argsort(inverse, stable=True)
+    counts = torch.bincount(inverse, minlength=uniq.numel())
+    group = inverse[order]
+    first = torch.ones_like(group, dtype=torch.bool)
+    first[1:] = group[1:] != group[:-1]
+    last = torch.ones_like(first)
+    last[:-1] = first[1:]
+    return _Groups(uniq, order, counts, first, last)
+
+
+def _layout_problem(name: str, groups: _Groups, done: torch.Tensor, start: torch.Tensor | None) -> str | None:
+    """Why the steps of one write cannot be tracked as episodes, or None: within a write, a
+    trajectory id may not start a new episode after its first step nor go on after its end."""
+    ids = groups.uniq.repeat_interleave(groups.counts)  # the trajectory id of each row of `order`
+    if start is not None:
+        late_start = start[groups.order] & ~groups.first
+        if late_start.any():
+            traj_id = int(ids[late_start][0])
+            return (
+                f"{name}: trajectory id {traj_id} starts a new episode after its first step in one "
+                "write; every episode needs its own trajectory id."
+            )
+    early_end = done[groups.order] & ~groups.last
+    if early_end.any():
+        traj_id = int(ids[early_end][0])
+        return (
+            f"{name}: trajectory id {traj_id} has a step after its episode's end in one write; every "
+            "episode needs its own trajectory id."
+        )
+    return None
+
+
+def _non_flat_message(name: str, shape: tuple) -> str:
+    return (
+        f"{name}: written rows have batch shape {shape}, not flat steps. A storage built with ndim=1 stores "
+        "each row of a write as one item, so a [num_envs, T] batch (or a batched env's per-step rb.add) became "
+        f"{shape[0]} items of {list(shape[1:])} steps, and its first write fixed that layout: this storage can "
+        "no longer take flat steps. Build a new storage and write flat steps: give the buffer you extend the "
+        "transform torchrl_sors.data.episode_index.FlatSteps() (e.g. TensorDictReplayBuffer(storage=storage, "
+        "transform=FlatSteps())), which flattens every write before it is stored and so takes the batches of "
+        "Collector(batched_env, ..., replay_buffer=rb); or extend with rb.extend(batch.reshape(-1)). A "
+        "collector's per-step writes (extend_buffer=False) cannot be flattened: keep extend_buffer=True."
+    )
+
+
+def _unseen_rows_message(name: str, rows: int) -> str:
+    return (
+        f"{name}: the storage already held {rows} rows when this index first saw it. An episode index learns "
+        "about episodes as they are written (the storage tells the buffers built over it after each write), "
+        "so it would never see those: build its buffer before the first write of the shared storage, or "
+        "restore its state saved with the storage's (load_state_dict / loads)."
+    )
