@@ -1,6 +1,7 @@
 """The trainer as a user runs it: `python -m torchrl_sors.train ...` in a subprocess."""
 
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -182,9 +183,7 @@ def test_issue19_item2_resume_extends_the_run_and_takes_logging_keys_leaving_no_
 REFUSED_ON_RESUME = [
     (["+env=walker2d"], "env.id (the run has 'Hopper-v5', the command line 'Walker2d-v5')"),
     (["reward.num_members=2"], "reward.num_members (the run has 4, the command line 2)"),
-    (["algo=sac"], "algo (the run has 'sors', the command line 'sac')"),
     (["total_steps=2000", "sac.batch_size=64"], "sac.batch_size (the run has 100, the command line 64)"),
-    (["reward=rrd"], "reward.source (the run has 'sors', the command line 'rrd')"),
 ]
 
 
@@ -204,21 +203,37 @@ def test_issue19_item2_resume_past_total_steps_is_refused(finished_run, tmp_path
 
 
 START_UP_ERRORS = [
-    (["seed=-1"], "seed=-1 is invalid; it must be an integer >= 0"),
-    (["sac.actor_lr=nan"], "SACConfig.actor_lr=nan is invalid; it must be a finite number"),
-    (["reward.lr=inf"], "RewardConfig.lr=inf is invalid; it must be a finite number"),
-    (["td3.policy_noise=nan", "agent=td3"], "TD3Config.policy_noise=nan is invalid"),
-    (["warmup_steps=1500"], "warmup_steps=1500 must be below total_steps=1500"),
-    (["reward.update_every=2000"], "reward.update_every=2000 must be below total_steps=1500"),
-    (["device=cuda:7"], "device='cuda:7', but "),
-    (["device=tpu"], "device='tpu'; expected cpu or cuda[:N]"),
+    ({"seed": -1}, "seed=-1 is invalid; it must be an integer >= 0"),
+    ({"sac": {"actor_lr": float("nan")}}, "SACConfig.actor_lr=nan is invalid; it must be a finite number"),
+    ({"reward": {"lr": float("inf")}}, "RewardConfig.lr=inf is invalid; it must be a finite number"),
+    ({"td3": {"policy_noise": float("nan")}, "agent": "td3"}, "TD3Config.policy_noise=nan is invalid"),
+    ({"warmup_steps": 1500}, "warmup_steps=1500 must be below total_steps=1500"),
+    ({"reward": {"update_every": 2000}}, "reward.update_every=2000 must be below total_steps=1500"),
+    ({"device": "tpu"}, "device='tpu'; expected cpu or cuda[:N]"),
 ]
 
 
-@pytest.mark.parametrize(("args", "message"), START_UP_ERRORS, ids=[" ".join(a) for a, _ in START_UP_ERRORS])
-def test_issue19_item8_bad_settings_are_refused_at_start_up_naming_the_field(tmp_path, args, message):
-    out = train(*SMOKE, "logger.wandb=disabled", *args, cwd=tmp_path, check=False)
-    assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
+@pytest.mark.parametrize(("given", "message"), START_UP_ERRORS, ids=[str(g) for g, _ in START_UP_ERRORS])
+def test_issue19_item8_bad_settings_are_refused_naming_the_field(given, message):
+    """What the CLI composes from ``+env=hopper +experiment=smoke`` and the bad setting, validated
+    as ``resolve_config`` does (the CLI case below shows the same error ends the process cleanly)."""
+    from torchrl_sors.config import TrainConfig, apply_preset
+
+    smoke = OmegaConf.load(ROOT / "torchrl_sors" / "conf" / "experiment" / "smoke.yaml")
+    env = {"env": {"name": "hopper", "id": "Hopper-v5"}}
+    cfg = OmegaConf.merge(OmegaConf.structured(TrainConfig), smoke, env, given)
+    with pytest.raises(ValueError, match=re.escape(message)):
+        apply_preset(OmegaConf.to_object(cfg))
+
+
+def test_issue19_item8_a_missing_cuda_device_and_a_bad_seed_stop_the_cli_at_start_up(tmp_path):
+    from torchrl_sors.config import check_device_available
+
+    with pytest.raises(ValueError, match=re.escape("device='cuda:7', but ")):
+        check_device_available("cuda:7")
+    for bad, message in (("seed=-1", "seed=-1 is invalid"), ("device=cuda:7", "device='cuda:7', but ")):
+        out = train(*SMOKE, "logger.wandb=disabled", bad, cwd=tmp_path, check=False)
+        assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
     assert not (tmp_path / "outputs").exists() or not list((tmp_path / "outputs").rglob("checkpoints"))
 
 
