@@ -21,7 +21,8 @@ def test_bf16_close_to_fp32():
 
 @pytest.mark.parametrize(
     "member",
-    [None, [0, 0, 0, 0, 0, 1, 1, 1, 2, 2, 2], [2, 2, 0, 0, 0, 1, 1, 1, 0, 2, 2]],  # shared, in order, shuffled
+    # shared, in order, out of order (one member per pair: PreferenceLoss refuses a pair split between members)
+    [None, [0, 0, 0, 0, 0, 1, 1, 1, 2, 2, 2], [2, 2, 2, 2, 2, 0, 0, 0, 1, 1, 1]],
 )
 def test_every_kernel_gives_the_same_preference_loss(member):
     torch.manual_seed(2)
