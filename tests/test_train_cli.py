@@ -197,9 +197,11 @@ def test_issue19_item2_resume_refuses_overrides_that_change_what_is_learned(fini
     assert (finished_run / "checkpoints" / "latest").read_text() == "step_000001000"
 
 
-def test_issue19_item2_resume_past_total_steps_is_refused(finished_run, tmp_path):
+def test_issue19_item2_resume_past_total_steps_is_refused_keeping_the_run_config(finished_run, tmp_path):
+    before = (finished_run / "config.yaml").read_text()
     out = train(f"resume={finished_run}", "total_steps=800", cwd=tmp_path, check=False)
     assert out.returncode == 2 and "past total_steps=800; pass total_steps >= 1000" in out.stderr
+    assert (finished_run / "config.yaml").read_text() == before  # a later plain resume still works
 
 
 START_UP_ERRORS = [

@@ -211,11 +211,11 @@ def main(cfg: DictConfig) -> None:
 
     train_cfg, run_dir = resolve_config(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
-    OmegaConf.save(OmegaConf.structured(train_cfg), run_dir / "config.yaml")
     try:
         trainer = Trainer(train_cfg, run_dir)
     except CheckpointError as err:
         _fail(f"cannot resume from {run_dir}: {err}")
+    OmegaConf.save(OmegaConf.structured(train_cfg), run_dir / "config.yaml")  # a refused resume keeps the old
 
     def request_stop(signum, frame):
         trainer.stop_signal = signum
