@@ -36,10 +36,12 @@ format: setup
 	$(PY) -m ruff check --fix .
 
 # The paper's delayed-Hopper comparison at 100k env steps: 3 algos x 3 seeds through the multirun,
-# then the figure and table (about 80 min on a 2-core machine at the current speed).
+# then the figure and table (about 80 min on a 2-core machine at the current speed). The committed
+# runs used sac.impl=fused, since removed: the compiled default computes the same updates to float
+# summation order.
 reproduce-hopper: setup
 	$(PY) -m torchrl_sors.train -m seed=0,1,2 algo=sors,sac,sac_dense +env=hopper total_steps=100000 \
-		reward.precision=fp32 reward.concurrent=false sac.impl=fused \
+		reward.precision=fp32 reward.concurrent=false \
 		logger.wandb=disabled logger.progress=false hydra.sweep.dir=$(HOPPER_100K)/runs \
 		'hydra.sweep.subdir=$${sors_run_name:_}'  # the committed runs' names (only env, algo, seed vary)
 	$(PY) -m torchrl_sors.plot $(HOPPER_100K)/runs --ema 0.6 --steps 25000,50000,75000,100000 \

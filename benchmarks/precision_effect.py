@@ -2,12 +2,12 @@
 
     python benchmarks/precision_effect.py RUN_DIR [--steps 300] [--threads 1]
 
-Loads the latest checkpoint of a SORS run (its replay buffer and episode index), then trains three
+Loads the latest checkpoint of a SORS run (its replay buffer and episode index), then trains
 reward ensembles from the same initialisation on the same sequence of pairs (10 per member, 4
 members, the paper's step): plain autograd in fp32 with denormals kept (the reference), then with
-denormals flushed (`flush_denormal=true`, the default) the chunked kernel in fp32, the oneDNN
-kernel in fp32 (the defaults) and the oneDNN kernel in bf16 (`reward.precision=bf16`), and the
-chunked kernel in bf16. Prints for each: the mean loss over
+denormals flushed (as the trainer runs) the oneDNN kernel in fp32 (the defaults), the oneDNN
+kernel in bf16 (`reward.precision=bf16`) and autograd in bf16 (autocast; what `kernel=auto` takes
+where oneDNN lacks bf16). Prints for each: the mean loss over
 the last 50 steps, the pair accuracy on 500 fixed pairs, the Kendall tau of learned vs true return
 over the 50 newest episodes, and ms per SGD step.
 """
@@ -58,10 +58,9 @@ def main() -> None:
     base = RewardEnsemble.from_env(make_env(cfg.env, seed=0), preset=cfg.reward.arch.value)
     variants = [  # (name, precision, kernel, flush_denormal)
         ("fp32 autograd, denormals kept", "fp32", "autograd", False),
-        ("fp32 chunked, denormals flushed", "fp32", "chunked", True),
         ("fp32 onednn, denormals flushed", "fp32", "onednn", True),
         ("bf16 onednn, denormals flushed", "bf16", "onednn", True),
-        ("bf16 chunked, denormals flushed", "bf16", "chunked", True),
+        ("bf16 autograd, denormals flushed", "bf16", "autograd", True),
     ]
     for name, precision, kernel, flush in variants:
         torch.set_flush_denormal(flush)

@@ -31,9 +31,10 @@ from pathlib import Path
 import torch
 from omegaconf import OmegaConf
 
-from torchrl_sors.config import RewardSource, TrainConfig, apply_preset
+from torchrl_sors.config import RewardSource, apply_preset
 from torchrl_sors.objectives.ranking import episode_returns
 from torchrl_sors.rewards.diagnostics import kendall_tau, latest_episode_steps
+from torchrl_sors.saved_config import load_saved
 from torchrl_sors.trainer import Trainer
 from torchrl_sors.trainer.checkpoint import latest_checkpoint
 
@@ -44,9 +45,7 @@ def _pearson(x: torch.Tensor, y: torch.Tensor) -> float:
 
 def _trainer(run_dir: Path, tmp: Path) -> Trainer:
     """The run's trainer, restored from a copy of its latest checkpoint (the run dir stays untouched)."""
-    cfg = apply_preset(
-        OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(TrainConfig), OmegaConf.load(run_dir / "config.yaml")))
-    )
+    cfg = apply_preset(OmegaConf.to_object(load_saved(run_dir / "config.yaml")[0]))
     if cfg.reward.source != RewardSource.sors:
         raise SystemExit(f"{run_dir}: reward source {cfg.reward.source.value}, not sors: no learned reward to align")
     checkpoint = latest_checkpoint(run_dir / "checkpoints")

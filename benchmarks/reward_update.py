@@ -1,14 +1,14 @@
 """Milliseconds per reward SGD step at the paper's size: 10 pairs x 2 episodes x 1000 steps x 4 members.
 
-    python benchmarks/reward_update.py [--threads 1] [--repeats 10] [--in-features 23] [--chunk-sizes 256 1024]
-                                       [--heap keep|default] [--kernels autograd onednn chunked]
+    python benchmarks/reward_update.py [--threads 1] [--repeats 10] [--in-features 23]
+                                       [--heap keep|default] [--kernels autograd onednn]
                                        [--check-inputs on|off|both] [--discount 1.0]
 
 Each member gets its own 10 pairs (the released code), so one step runs every member over 20,000
 steps: 80,000 (s, a) rows through the ensemble, forward and backward, then AdamW. Prints one line per
-(preset, path, precision): the plain autograd path (`reward.kernel=autograd`; bf16 by autocast), the
-whole-batch oneDNN path (`reward.kernel=onednn`, what `auto` picks on CPU) and the chunked path at each
-chunk size (`reward.kernel=chunked`). `in_features` defaults to HalfCheetah-v5's 17 + 6. `--heap keep`
+(preset, path, precision): the plain autograd path (`reward.kernel=autograd`; bf16 by autocast) and the
+whole-batch oneDNN path (`reward.kernel=onednn`, what `auto` picks on CPU). `in_features` defaults
+to HalfCheetah-v5's 17 + 6. `--heap keep`
 (default, as the trainer's `keep_freed_memory=true`) keeps freed memory mapped; `default` is glibc's.
 `--check-inputs both` times each path with and without `PreferenceLoss`'s input checks (ids without
 gaps, one label and member per pair, contiguous episodes with `--discount` < 1), their steps
@@ -79,9 +79,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--in-features", type=int, default=23)
     parser.add_argument("--episode-steps", type=int, default=1000)
-    parser.add_argument("--chunk-sizes", type=int, nargs="*", default=[256, 1024], help="chunked paths to time")
     parser.add_argument("--heap", choices=["keep", "default"], default="keep")
-    parser.add_argument("--kernels", nargs="*", default=["autograd", "onednn", "chunked"], help="paths to time")
+    parser.add_argument("--kernels", nargs="*", default=["autograd", "onednn"], help="paths to time")
     parser.add_argument("--presets", nargs="*", default=["released", "paper"])
     parser.add_argument("--precisions", nargs="*", default=["fp32", "bf16"])
     parser.add_argument("--check-inputs", choices=["on", "off", "both"], default="on")
@@ -95,24 +94,19 @@ def main() -> None:
     sample = make_sample(args.in_features, length=args.episode_steps)
     rows = f"rows={sample.numel()} (4 members x 20 episodes x {args.episode_steps} steps)"
     print(f"threads={args.threads} heap={args.heap} {rows} discount={args.discount} check_inputs={args.check_inputs}")
-    paths = [
-        *([("autograd", 1)] if "autograd" in args.kernels else []),
-        *([("onednn", 1)] if onednn_available() and "onednn" in args.kernels else []),
-        *[("chunked", c) for c in args.chunk_sizes if "chunked" in args.kernels],
-    ]
+    paths = [k for k in ("autograd", "onednn") if k in args.kernels and (k != "onednn" or onednn_available())]
     checks = {"on": [True], "off": [False], "both": [True, False]}[args.check_inputs]
     for preset in args.presets:
-        for kernel, chunk_size in paths:
+        for kernel in paths:
             for precision in args.precisions:
                 runs = []
                 for check in checks:
                     torch.manual_seed(0)
                     net = RewardEnsemble(args.in_features, preset=preset)
-                    options = {"kernel": kernel, "chunk_size": chunk_size, "discount": args.discount}
+                    options = {"kernel": kernel, "discount": args.discount}
                     loss_fn = PreferenceLoss(net, precision=precision, check_inputs=check, **options)
                     runs.append((loss_fn, torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-5)))
-                path = f"chunk_size={chunk_size}" if kernel == "chunked" else kernel
-                name = f"preset={preset:8s} {path:15s} precision={precision}"
+                name = f"preset={preset:8s} {kernel:15s} precision={precision}"
                 if len(runs) == 1:
                     ms = time_step(*runs[0], sample, args.repeats)
                     print(f"{name}: {ms:7.1f} ms per reward SGD step")

@@ -3,7 +3,7 @@
     taskset -c 1 python benchmarks/sac_update.py [--env Hopper-v5] [--updates 1000] [--threads 1]
 
 Times, on random batches of the env's sizes, ``sac.impl=compiled`` (one ``CompiledSACUpdate``
-call: losses, gradients, Adam and the Polyak average) and ``sac.impl=fused`` (``FusedSACLoss``,
+call: losses, gradients, Adam and the Polyak average) and the same losses eager (``FusedSACLoss``,
 ``backward()``, fused Adam, ``SoftUpdate``), interleaved, after a warm-up (the compile time is
 printed apart). Compare with ``../shared/peers/minimal_sac_update.py`` in the same sitting.
 """
@@ -55,9 +55,9 @@ def main() -> None:
         optim.step()
         soft_update.step()
 
-    times = {"compiled": [], "fused": []}
+    times = {"compiled": [], "eager": []}
     for _ in range(3):  # interleaved blocks
-        for name, fn in (("compiled", compiled), ("fused", eager)):
+        for name, fn in (("compiled", compiled), ("eager", eager)):
             for batch in batches[:10]:  # warm
                 fn(*batch) if name == "compiled" else fn(batch)
             t0 = time.perf_counter()
@@ -67,7 +67,7 @@ def main() -> None:
             times[name].append((time.perf_counter() - t0) / (args.updates // 3) * 1e3)
     for name, ms in times.items():
         print(f"{name}: {min(ms):.2f} ms per update (blocks: {', '.join(f'{m:.2f}' for m in ms)})")
-    print(f"ratio fused / compiled: {min(times['fused']) / min(times['compiled']):.2f}")
+    print(f"ratio eager / compiled: {min(times['eager']) / min(times['compiled']):.2f}")
 
 
 if __name__ == "__main__":

@@ -14,10 +14,13 @@ def run(script, *args):
 
 
 def test_reward_update_benchmark_prints_every_preset_path_and_precision():
-    args = ("--repeats", "1", "--episode-steps", "20", "--chunk-sizes", "8")
+    from torchrl_sors.modules.onednn_kernel import onednn_available
+
+    args = ("--repeats", "1", "--episode-steps", "20", "--precisions", "fp32")
     lines = [line for line in run("reward_update.py", *args).splitlines() if "ms" in line]
-    assert len(lines) == 12 and {"released", "paper"} <= {line.split()[0].split("=")[1] for line in lines}
-    assert {line.split()[1] for line in lines} == {"autograd", "onednn", "chunk_size=8"}
+    paths = {"autograd", "onednn"} if onednn_available() else {"autograd"}
+    assert len(lines) == 2 * len(paths) and {"released", "paper"} == {line.split()[0].split("=")[1] for line in lines}
+    assert {line.split()[1] for line in lines} == paths
 
 
 def test_collection_floor_benchmark_prints_its_four_loops():
@@ -70,7 +73,7 @@ def test_reward_alignment_restores_a_sors_run_and_agrees_with_its_own_diagnostic
     means = [np.bincount(ids, v) / np.bincount(ids) for v in (learned, true)]
     within = np.corrcoef(learned - means[0][ids], true - means[1][ids])[0, 1]
     assert np.isclose(a["within_r"], within)
-    restored.reward_learner.close()
+    restored.reward.learner.close()
     trainer.reward.learner.close()
     assert {p: p.stat().st_mtime_ns for p in run_dir.rglob("*")} == files  # the run dir is only read
     # the command line prints one row per run, and refuses a run without a learned reward

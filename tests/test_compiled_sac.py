@@ -39,7 +39,7 @@ def test_compiled_updates_equal_losses_backward_adam_and_soft_update(env_id):
     batches = _batches(env, 10)
     torch.manual_seed(5)
     plain = []
-    for batch in batches:  # the plain eager path the trainer ran before (sac.impl=fused)
+    for batch in batches:  # the same losses, eager, then backward, Adam and the soft update
         out = fused.losses(*batch)
         optim.zero_grad()
         (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()

@@ -1,4 +1,4 @@
-"""`sac.impl=fused` computes what TorchRL's SACLoss computes, on the same parameters."""
+"""`FusedSACLoss`, the losses the compiled update compiles, computes what TorchRL's SACLoss computes."""
 
 import pytest
 import torch
@@ -15,7 +15,7 @@ KEYS = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy")
 def test_fused_losses_and_gradients_equal_sacloss(env_id):
     torch.manual_seed(0)
     env = make_env(EnvConfig(name="x", id=env_id, max_episode_steps=100), seed=0)
-    cfg = SACConfig(hidden_sizes=[64, 64], qvalue_lr=1e-3, impl="fused")
+    cfg = SACConfig(hidden_sizes=[64, 64], qvalue_lr=1e-3, impl="compiled")
     actor, loss, fused, optim, target = make_sac(env, cfg, reward_key="reward")
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), batch_size=64)
     rb.extend(env.rollout(300, break_when_any_done=False).reshape(-1))
@@ -37,39 +37,6 @@ def test_fused_losses_and_gradients_equal_sacloss(env_id):
     for a, b in zip(got_grads, ref_grads):  # float summation order: on an AMD EPYC (AVX2) one of
         # Humanoid's 46,720 first-layer gradients differs by 3.2e-6 from SACLoss's; none by 1e-5
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
-
-
-def test_compiled_fused_losses_and_gradients_equal_sacloss():
-    """`compile=true`: torch.compile of the fused losses, with inductor drawing eager's random numbers."""
-    import torch._inductor.config as inductor_config
-
-    # same noise as eager, to compare; patch() restores the config (monkeypatch broke it for later compiles)
-    with inductor_config.patch(fallback_random=True):
-        _compare_compiled_fused_losses()
-
-
-def _compare_compiled_fused_losses():
-    torch.manual_seed(0)
-    env = make_env(EnvConfig(name="x", id="Hopper-v5", max_episode_steps=100), seed=0)
-    cfg = SACConfig(hidden_sizes=[64, 64], qvalue_lr=1e-3, impl="fused")
-    _, loss, compiled, optim, _ = make_sac(env, cfg, reward_key="reward", compile=True)
-    assert hasattr(compiled.losses, "_torchdynamo_orig_callable")  # wrapped by torch.compile
-    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), batch_size=64)
-    rb.extend(env.rollout(300, break_when_any_done=False).reshape(-1))
-    batch = rb.sample()
-    params = [p for group in optim.param_groups for p in group["params"]]
-    results = []
-    for fn in (loss, compiled):
-        optim.zero_grad()
-        torch.manual_seed(1)
-        out = fn(batch.clone())
-        (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
-        results.append(({k: out[k].detach().clone() for k in KEYS}, [p.grad.clone() for p in params]))
-    (ref, ref_grads), (got, got_grads) = results
-    for k in KEYS:
-        torch.testing.assert_close(got[k], ref[k], rtol=1e-5, atol=1e-6)
-    for a, b in zip(got_grads, ref_grads):
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
 
 
 def test_fused_refuses_a_loss_it_does_not_reproduce():

@@ -87,9 +87,9 @@ def test_trainer_runs_are_identical_with_lean_and_torchrl_collection(tmp_path):
     assert len(lean.storage) == n == 1000
     for key in ref.storage[:n].keys(True, True):
         assert torch.equal(lean.storage[:n][key], ref.storage[:n][key]), key
-    for a, b in zip(lean.sac_loss.parameters(), ref.sac_loss.parameters(), strict=True):
+    for a, b in zip(lean.agent.loss.parameters(), ref.agent.loss.parameters(), strict=True):
         assert torch.equal(a, b)
-    for a, b in zip(lean.reward_net.parameters(), ref.reward_net.parameters(), strict=True):
+    for a, b in zip(lean.reward.reward_net.parameters(), ref.reward.reward_net.parameters(), strict=True):
         assert torch.equal(a, b)
 
 

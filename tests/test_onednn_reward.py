@@ -1,10 +1,47 @@
 import pytest
 import torch
 
-from tests.test_chunked_reward import PRESET_SHAPES, _grads, check_bf16_close_to_fp32, check_equals_autograd
 from tests.test_preference_loss import tiny_batch
 from torchrl_sors import PreferenceLoss, RewardEnsemble
 from torchrl_sors.modules.onednn_kernel import onednn_available, onednn_member_rewards
+
+
+def _grads(net, rewards, weight):
+    net.zero_grad()
+    (rewards * weight).sum().backward()
+    return [p.grad.clone() for p in net.parameters()]
+
+
+def check_equals_autograd(kernel, preset, shape):
+    """``kernel(net, x)``'s rewards and gradients equal autograd's up to float summation order."""
+    torch.manual_seed(0)
+    net = RewardEnsemble(14, preset=preset)
+    x = torch.randn(shape)
+    weight = torch.randn(4, shape[-2])  # an arbitrary upstream gradient per reward
+    ref = net.member_rewards(x)
+    got = kernel(net, x)
+    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)
+    for g, r in zip(_grads(net, got, weight), _grads(net, ref, weight)):
+        assert ((g - r).norm() / r.norm()).item() < 1e-5
+
+
+PRESET_SHAPES = [("released", (4, 1000, 14)), ("paper", (700, 14))]  # per-member rows / rows shared by members
+
+
+def check_bf16_close_to_fp32(kernel):
+    """``kernel(net, x)`` in bf16: fp32 rewards and gradients within 1 % and 2 % of autograd's."""
+    torch.manual_seed(0)
+    net = RewardEnsemble(23)
+    x = torch.randn(4, 2000, 23)
+    weight = torch.randn(4, 2000)
+    ref = net.member_rewards(x)
+    got = kernel(net, x)
+    assert got.dtype == torch.float32
+    assert ((got - ref).norm() / ref.norm()).item() < 1e-2
+    for g, r in zip(_grads(net, got, weight), _grads(net, ref, weight)):
+        assert g.dtype == torch.float32
+        assert ((g - r).norm() / r.norm()).item() < 2e-2
+
 
 pytestmark = pytest.mark.skipif(not onednn_available(), reason="this PyTorch build has no oneDNN linear + tanh")
 
@@ -29,11 +66,11 @@ def test_every_kernel_gives_the_same_preference_loss(member):
     net = RewardEnsemble(5, num_members=3)
     td = tiny_batch(None if member is None else torch.tensor(member))
     results = {}
-    for kernel in ("autograd", "chunked", "onednn"):
-        out = PreferenceLoss(net, kernel=kernel, chunk_size=4)(td)
+    for kernel in ("autograd", "onednn"):
+        out = PreferenceLoss(net, kernel=kernel)(td)
         results[kernel] = (out, _grads(net, out["loss_preference"], 1.0))
     ref, ref_grads = results["autograd"]
-    for kernel in ("chunked", "onednn"):
+    for kernel in ("onednn",):
         got, got_grads = results[kernel]
         for key in ("loss_preference", "accuracy", "return_gap"):
             torch.testing.assert_close(got[key], ref[key])
@@ -46,7 +83,7 @@ def test_auto_kernel_is_onednn_on_cpu_and_autograd_elsewhere():
     assert loss.kernel == "auto"
     assert loss.resolved_kernel("cpu") == "onednn"
     assert loss.resolved_kernel("cuda") == "autograd"
-    assert PreferenceLoss(RewardEnsemble(5), kernel="chunked").resolved_kernel("cpu") == "chunked"
+    assert PreferenceLoss(RewardEnsemble(5), kernel="autograd").resolved_kernel("cpu") == "autograd"
 
 
 def test_bad_arguments_are_named():

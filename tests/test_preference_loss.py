@@ -283,7 +283,7 @@ def test_plain_module_rejects_ensemble_only_options_and_member_pairs():
     module = plain_reward()
     for kernel in ("auto", "autograd"):
         assert PreferenceLoss(module, kernel=kernel).resolved_kernel() == "autograd"
-    for kernel in ("onednn", "chunked"):
+    for kernel in ("onednn",):
         with pytest.raises(ValueError, match=rf"kernel='{kernel}' needs a RewardEnsemble.*'auto' or 'autograd'"):
             PreferenceLoss(module, kernel=kernel)
     with pytest.raises(ValueError, match=r"precision='bf16' needs a RewardEnsemble.*precision='fp32'"):

@@ -89,13 +89,3 @@ def test_the_trainer_gives_the_agent_the_current_reward_of_every_row(tmp_path, c
     draws = trainer.sac_updates * cfg.sac.batch_size + 3 * 512
     assert trainer.reward.relabel_cache.computed_rows < draws
     trainer.reward.learner.close()
-
-
-def test_relabel_cache_false_relabels_in_the_buffer(tmp_path):
-    cfg = tiny_config()
-    cfg.total_steps, cfg.reward.relabel_cache = 600, False
-    trainer = Trainer(cfg, tmp_path)
-    trainer.train()
-    assert trainer.reward.relabel_cache is None
-    batch = trainer.sac_rb.sample(batch_size=64)
-    torch.testing.assert_close(batch[KEY], _fresh(trainer.reward.reward_net, batch), rtol=0, atol=0)

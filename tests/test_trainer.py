@@ -139,13 +139,12 @@ def test_default_threads_share_the_cores_between_jobs_and_training_threads(monke
 
 
 def test_reward_kernel_is_validated_and_reaches_the_loss(tmp_path):
-    with pytest.raises(ValueError, match="reward.kernel='triton'; expected one of auto, onednn, chunked, autograd"):
+    with pytest.raises(ValueError, match="reward.kernel='triton'; expected one of auto, onednn, autograd"):
         RewardConfig(kernel="triton")
     cfg = tiny_config()
-    cfg.reward.kernel, cfg.reward.chunk_size = "chunked", 64
+    cfg.reward.kernel = "autograd"
     trainer = Trainer(cfg, tmp_path)
-    loss = trainer.reward.learner.loss
-    assert (loss.kernel, loss.chunk_size) == ("chunked", 64)
+    assert trainer.reward.learner.loss.kernel == "autograd"
 
 
 # ---- issue 10 ------------------------------------------------------------------------------------
@@ -191,26 +190,27 @@ def test_paper_preset_labels_and_loss_use_the_same_discounted_return(tmp_path):
         discounted = (reward * 0.99 ** torch.arange(reward.numel(), dtype=torch.float64)).sum()
         torch.testing.assert_close(ep["episode_return"][0].double(), discounted, rtol=1e-5, atol=1e-4)
     released = Trainer(tiny_config(), tmp_path / "released")
-    assert released.pairs.discount == released.reward_learner.loss.discount == 1.0
+    assert released.reward.pairs.discount == released.reward.learner.loss.discount == 1.0
 
 
-@pytest.mark.parametrize("impl", ["compiled", "fused"])
+@pytest.mark.parametrize("impl", ["compiled", "torchrl"])
 @pytest.mark.parametrize(
     ("algo", "read"),
     [(Algo.sors, "learned_reward"), (Algo.sac, "reward"), (Algo.sac_dense, "dense_reward")],
 )
 def test_sac_updates_read_the_reward_of_their_algo(tmp_path, algo, read, impl):
-    """The SAC updates (compiled, the default, and fused) must read learned_reward, reward or
-    dense_reward; NaN in the other keys must not reach them, NaN in their own key must (issue 10.10)."""
+    """The SAC updates (compiled, the default, and TorchRL's eager SACLoss) must read learned_reward,
+    reward or dense_reward; NaN in the other keys must not reach them, NaN in their own key must."""
+    from torchrl.objectives import SACLoss
+
     from torchrl_sors.agents.sac_losses import FusedSACLoss
 
     cfg = tiny_config(algo=algo)
     cfg.total_steps, cfg.sac.impl = 600, impl
     trainer = Trainer(cfg, tmp_path)
     trainer.train()
-    assert isinstance(trainer.agent.update_loss, FusedSACLoss) and (trainer.agent.step is not None) == (
-        impl == "compiled"
-    )
+    expected = FusedSACLoss if impl == "compiled" else SACLoss
+    assert isinstance(trainer.agent.update_loss, expected) and (trainer.agent.step is not None) == (impl == "compiled")
     clean_batch = trainer._agent_sample  # the buffer's sample, relabelled (by the cache under sors)
 
     def poisoned(keys):
@@ -340,26 +340,6 @@ def test_sors_trains_and_resumes_on_cuda(tmp_path):
     assert resumed.storage[:1]["observation"].device.type == "cuda"
     resumed.train()
     assert resumed.env_steps == 1500
-
-
-def test_async_collection_keeps_the_schedule_and_whole_episodes_and_follows_the_weights(tmp_path):
-    """async_collection=true: a worker process collects beside the updates (issue 11); the worker
-    acts with the trained weights (TorchRL moves them to shared memory; the compiled update rebinds)."""
-    cfg = tiny_config(async_collection=True)
-    trainer = Trainer(cfg, tmp_path)
-    trainer.train()
-    assert trainer.env_steps == 1000 and trainer.reward_updates == 6 and trainer.sac_updates == 2 * 11
-    index, episode_id, _ = trainer.reward.pairs.latest_episodes(10**6)
-    steps = trainer.storage[index]
-    for e in range(int(episode_id.max()) + 1):
-        assert _whole(steps[episode_id == e])
-    # the compiled update writes into the parameters the worker reads
-    actor_params = list(trainer.agent.collect_policy.actor_net.parameters())
-    assert all(p.is_shared() for p in actor_params)
-    bound = trainer.agent.step._params[: len(actor_params)]
-    assert all(b.data_ptr() == p.data_ptr() for b, p in zip(bound, actor_params))
-    with pytest.raises(ValueError, match="num_envs=1"):
-        tiny_config(async_collection=True, env=EnvConfig(name="hopper", id="Hopper-v5", num_envs=2))
 
 
 def test_reward_precision_auto_resolves_from_the_cpu(monkeypatch):

@@ -7,7 +7,6 @@ from torchrl_sors.data.pair_sampler import TrajectoryPairSampler
 from torchrl_sors.data.relabel_cache import RelabelCache
 from torchrl_sors.data.reward_relabel import RewardRelabel
 from torchrl_sors.envs.delayed_reward import DelayedReward
-from torchrl_sors.modules.chunked_kernel import chunked_member_rewards
 from torchrl_sors.modules.reward_ensemble import REWARD_PRESETS, RewardEnsemble
 from torchrl_sors.objectives.preference_loss import PreferenceLoss
 from torchrl_sors.objectives.ranking import bradley_terry_loss, episode_returns, plackett_luce_loss
@@ -25,7 +24,6 @@ __all__ = [
     "RewardRelabel",
     "RelabelCache",
     "RewardLearner",
-    "chunked_member_rewards",
     "episode_returns",
     "bradley_terry_loss",
     "EpisodeIndex",

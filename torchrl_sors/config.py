@@ -1,10 +1,8 @@
 """Structured (typed, validated) configs of the trainer, registered in Hydra's ConfigStore.
 
-Hydra/OmegaConf check types when the config is composed (``total_steps=abc`` or ``algo=ppo`` is
-refused naming the field); the ``__post_init__`` checks below refuse invalid values
-(``total_steps=-5``, ``sac.batch_size=0``) when the composed config is turned into these objects.
-Defaults are the paper's schedule; ``preset`` picks the paper text or the authors' released code
-where the two differ (see ``../shared/reference/paper_results.md`` and the README).
+Hydra/OmegaConf check types when the config is composed (``algo=ppo`` is refused naming the field);
+``__post_init__`` refuses invalid values (``total_steps=-5``). Defaults are the paper's schedule;
+``preset`` picks the paper text or the authors' released code where the two differ (docs/training.md).
 """
 
 from __future__ import annotations
@@ -20,21 +18,8 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 from torchrl_sors.modules.onednn_kernel import native_bf16_matmul, onednn_available
 from torchrl_sors.objectives.preference_loss import KERNELS
 
-__all__ = [
-    "Algo",
-    "Agent",
-    "RewardSource",
-    "TD3Config",
-    "run_label",
-    "Preset",
-    "EnvConfig",
-    "SACConfig",
-    "RewardConfig",
-    "LoggerConfig",
-    "TrainConfig",
-    "apply_preset",
-    "check_device_available",
-]
+__all__ = ["Algo", "Agent", "RewardSource", "TD3Config", "run_label", "Preset", "EnvConfig", "SACConfig"]
+__all__ += ["RewardConfig", "LoggerConfig", "TrainConfig", "apply_preset", "check_device_available"]
 
 
 class Algo(str, Enum):
@@ -112,14 +97,14 @@ class SACConfig:
     polyak: float = 0.995
     alpha_init: float = 0.2
     # compiled: the whole update (losses, gradients, Adam, Polyak) as one torch.compile'd program, a
-    # round's batches drawn at once; fused: FusedSACLoss on SACLoss's parameters (same losses);
-    # torchrl: SACLoss itself. All three compute the same updates (to float summation order).
+    # round's batches drawn at once; torchrl: SACLoss itself, eager (machines without a C++ compiler,
+    # and the compiled update's oracle). Both compute the same updates (to float summation order).
     impl: str = "compiled"
 
     def __post_init__(self):
         _finite(self)
-        if self.impl not in ("compiled", "fused", "torchrl"):
-            raise ValueError(f"config: sac.impl={self.impl!r}; expected compiled, fused or torchrl.")
+        if self.impl not in ("compiled", "torchrl"):
+            raise ValueError(f"config: sac.impl={self.impl!r}; expected compiled or torchrl.")
         _positive(self, "batch_size", "update_every", "updates_per_round", "actor_lr", "qvalue_lr", "alpha_lr")
         _positive(self, "alpha_init")
         if not 0 < self.gamma <= 1 or not 0 <= self.polyak < 1:
@@ -162,12 +147,8 @@ class RewardConfig:
     kendall_episodes: int = 50  # recent episodes of the Kendall-tau diagnostic
     precision: str = "fp32"  # fp32 | bf16 | auto (input precision of the reward net's products; auto: bf16 on
     # CPUs with bf16 matrix units, fp32 elsewhere and off the CPU; resolved when the run starts)
-    kernel: str = "auto"  # auto | onednn | chunked | autograd (how the reward SGD step runs; see PreferenceLoss)
-    chunk_size: int = 1024  # rows per member per chunk of kernel=chunked
+    kernel: str = "auto"  # auto | onednn | autograd (how the reward SGD step runs; see PreferenceLoss)
     concurrent: bool = False  # reward rounds on a background thread, SAC one round staler (2-core CPUs)
-    # each stored step's learned reward computed once per reward round (r_theta changes only there), not
-    # on every SAC batch; the same rewards to float rounding (RelabelCache). false: RewardRelabel per batch
-    relabel_cache: bool = True
     # reward=rrd: episodes per least-squares batch, steps drawn from each (|I|), net size; one round
     # of sac.updates_per_round steps of rrd_lr before each agent round
     rrd_episodes: int = 4
@@ -188,7 +169,6 @@ class RewardConfig:
         _positive(self, "weight_decay", allow_zero=True)
         if self.kernel not in KERNELS:
             raise ValueError(f"config: reward.kernel={self.kernel!r}; expected one of {', '.join(KERNELS)}.")
-        _positive(self, "chunk_size")
         if self.discount is not None and not 0 < self.discount <= 1:
             raise ValueError(f"config: reward.discount={self.discount} must be in (0, 1].")
 
@@ -258,13 +238,9 @@ class TrainConfig:
     checkpoint_interval: int = 50_000
     device: str = "cpu"
     num_threads: int | None = None  # None: this process's cores / joblib n_jobs (halved with reward.concurrent)
-    flush_denormal: bool = True  # flush fp32 denormals to zero: saturating tanh nets otherwise run ~2x slower
-    keep_freed_memory: bool = True  # glibc keeps freed blocks mapped: no page faults on each reward step's arrays
-    async_collection: bool = False  # collect in a worker process beside the updates (policy one round staler)
     # How the plain loop collects: lean (LeanCollector: the same batches as TorchRL's Collector, bit
     # for bit, ~3x cheaper per step; one CPU env only), torchrl (Collector), auto (lean where it can)
     collection: str = "auto"
-    compile: bool = False  # torch.compile the losses of sac.impl=fused|torchrl (CUDA graphs on cuda); time/compile
     resume: str | None = None  # a run directory to continue
     sac: SACConfig = field(default_factory=SACConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
@@ -303,8 +279,6 @@ class TrainConfig:
                 f"config: collection=lean steps one env on the CPU (device={self.device!r}, "
                 f"env.num_envs={getattr(self.env, 'num_envs', 1)}); use collection=auto or torchrl."
             )
-        if self.async_collection and self.env is not MISSING and self.env.num_envs != 1:
-            raise ValueError(f"config: async_collection=true needs env.num_envs=1, got {self.env.num_envs}.")
         if self.env is not MISSING and self.sac.update_every % self.env.num_envs:
             raise ValueError(
                 f"config: sac.update_every={self.sac.update_every} must be a multiple of "
@@ -411,6 +385,4 @@ def default_threads(cfg: TrainConfig, *, jobs: int = 1) -> int:
     threads = max(1, cores // max(1, jobs))
     if cfg.reward.source == RewardSource.sors and cfg.reward.concurrent:
         threads = max(1, threads // 2)
-    if cfg.async_collection:  # the collector's worker process takes a core
-        threads = max(1, threads - 1)
     return threads

@@ -35,6 +35,7 @@ from torchrl_sors.config import (
     register_configs,
     run_label,
 )
+from torchrl_sors.saved_config import load_saved
 from torchrl_sors.trainer.checkpoint import CheckpointError, latest_checkpoint
 
 CONF_DIR = str(Path(__file__).resolve().parent / "conf")  # shipped in the wheel (package data)
@@ -93,7 +94,9 @@ def resolve_config(cfg: DictConfig) -> tuple[TrainConfig, Path]:
         saved = run_dir / "config.yaml"
         if not saved.is_file():
             _fail(f"resume={cfg.resume!r}: no config.yaml there; expected a run directory of this trainer.")
-        saved_cfg = OmegaConf.merge(OmegaConf.structured(TrainConfig), OmegaConf.load(saved))
+        saved_cfg, notes = load_saved(saved)
+        for note in notes:
+            print(f"torchrl_sors.train: note: {note}.", file=sys.stderr)
         cfg = _resumed_config(saved_cfg, cfg, HydraConfig.get())
         cfg.resume = str(run_dir)
     else:

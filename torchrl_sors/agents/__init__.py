@@ -18,4 +18,4 @@ def make_agent(cfg, env, *, reward_key: str) -> Agent:
 
     if cfg.agent == Choice.td3:
         return TD3Agent(env, cfg.td3, cfg.sac, reward_key=reward_key, device=cfg.device)
-    return SACAgent(env, cfg.sac, reward_key=reward_key, device=cfg.device, compile=cfg.compile)
+    return SACAgent(env, cfg.sac, reward_key=reward_key, device=cfg.device)

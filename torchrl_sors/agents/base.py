@@ -39,9 +39,6 @@ class Agent:
         """One round of updates, each on a batch from ``sample(batch_size)``; returns metrics."""
         raise NotImplementedError
 
-    def bind(self) -> None:
-        """Re-reads parameters that a collector may have moved (shared memory); a no-op by default."""
-
     def parameters(self):
         raise NotImplementedError
 

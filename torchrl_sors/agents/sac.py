@@ -65,16 +65,15 @@ class TanhNormalSampler(TensorDictModuleBase):
         return tensordict
 
 
-def make_sac(env: EnvBase, cfg: SACConfig, *, reward_key: str, device: str = "cpu", compile: bool = False):
+def make_sac(env: EnvBase, cfg: SACConfig, *, reward_key: str, device: str = "cpu"):
     """SAC for ``env``'s specs: 2 Q-nets, auto-tuned entropy (target -|A|), Adam, Polyak targets.
 
     Returns ``(actor, loss, update_loss, optimizer, target_updater)``. ``loss`` is TorchRL's
     ``SACLoss`` reading its reward from ``("next", reward_key)``; ``update_loss`` computes the losses
-    for the updates: ``loss`` itself (``cfg.impl="torchrl"``) or a :class:`FusedSACLoss` on its
-    parameters (``"fused"``). The optimiser has one parameter group per part so that the actor, the
-    Q-functions and the temperature each get their own learning rate. ``compile=True`` wraps the
-    loss computation in ``torch.compile`` (``mode="reduce-overhead"``, i.e. CUDA graphs, on CUDA);
-    the parameters stay those of ``loss``.
+    for the updates: ``loss`` itself (``cfg.impl="torchrl"``) or, for the compiled update
+    (``"compiled"``), a :class:`FusedSACLoss` on its parameters (the same losses as pure tensor
+    functions). The optimiser has one parameter group per part so that the actor, the Q-functions
+    and the temperature each get their own learning rate.
     """
     action_spec = env.action_spec_unbatched.to(device)
     n_act = action_spec.shape[-1]
@@ -106,14 +105,8 @@ def make_sac(env: EnvBase, cfg: SACConfig, *, reward_key: str, device: str = "cp
     # FusedSACLoss does below): TorchRL warns "No target network updater" on a read before that.
     target_updater = SoftUpdate(loss, eps=cfg.polyak)
     update_loss = loss
-    if cfg.impl in ("fused", "compiled"):  # compiled: the trainer wraps it in a CompiledSACUpdate
+    if cfg.impl == "compiled":  # SACAgent wraps it in a CompiledSACUpdate
         update_loss = FusedSACLoss(loss, actor_net, reward_key=reward_key, gamma=cfg.gamma, action_spec=action_spec)
-    if compile and cfg.impl != "compiled":  # impl=compiled compiles the whole update itself
-        mode = "reduce-overhead" if torch.device(device).type == "cuda" else None
-        if cfg.impl == "fused":  # compile the pure tensor function; reading the batch stays eager
-            update_loss.losses = torch.compile(update_loss.losses, mode=mode)
-        else:
-            update_loss = torch.compile(loss, mode=mode)
     optimizer = torch.optim.Adam(
         [
             {"params": list(loss.actor_network_params.flatten_keys().values()), "lr": cfg.actor_lr},
@@ -147,10 +140,10 @@ class SACAgent(Agent):
         (2, ['sac/alpha', 'sac/entropy'])
     """
 
-    def __init__(self, env: EnvBase, cfg: SACConfig, *, reward_key: str, device: str = "cpu", compile: bool = False):
-        self.cfg, self.compile = cfg, compile
+    def __init__(self, env: EnvBase, cfg: SACConfig, *, reward_key: str, device: str = "cpu"):
+        self.cfg = cfg
         self.actor, self.loss, self.update_loss, self.optim, self.target_update = make_sac(
-            env, cfg, reward_key=reward_key, device=device, compile=compile
+            env, cfg, reward_key=reward_key, device=device
         )
         # Collection writes the actor's actions without building its TanhNormal (the same numbers).
         spec = env.action_spec_unbatched.to(device)
@@ -194,15 +187,12 @@ class SACAgent(Agent):
         for _ in range(self.cfg.updates_per_round):
             with timeit("sac_sample"):
                 batch = sample(self.cfg.batch_size)
-            # with compile=true, this session's first update compiles forward and backward: timed apart
-            first_compiled = self.compile and self.updates == self._session_first
-            with timeit("compile") if first_compiled else contextlib.nullcontext():
-                out = self.update_loss(batch)
-                loss = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
-                if not torch.isfinite(loss):
-                    raise FloatingPointError(f"non-finite SAC loss { ({k: out[k].item() for k in METRICS[:3]}) }")
-                self.optim.zero_grad()
-                loss.backward()
+            out = self.update_loss(batch)
+            loss = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"non-finite SAC loss { ({k: out[k].item() for k in METRICS[:3]}) }")
+            self.optim.zero_grad()
+            loss.backward()
             self.optim.step()
             self.target_update.step()
             totals += torch.stack([out[k].detach().float().reshape(()) for k in METRICS])

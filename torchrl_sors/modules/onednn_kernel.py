@@ -2,11 +2,11 @@
 
 One preference SGD step runs every ensemble member over every step of 20 whole episodes (80,000
 rows with 1000-step episodes). :func:`onednn_member_rewards` computes what
-:meth:`RewardEnsemble.member_rewards` computes, differentiated by hand like
-:mod:`torchrl_sors.modules.chunked_kernel`, but each member's layer is one oneDNN matrix product with the
-tanh applied inside it (``torch.ops.mkldnn._linear_pointwise``, the fused linear + pointwise op
-that inductor emits on CPU). The fusion removes the separate tanh pass and, in bf16, both dtype
-conversions per layer: the product accumulates in fp32 on the CPU's bf16 matrix units and writes
+:meth:`RewardEnsemble.member_rewards` computes, differentiated by hand: each member's layer is
+one oneDNN matrix product with the tanh applied inside it (``torch.ops.mkldnn._linear_pointwise``,
+the fused linear + pointwise op that inductor emits on CPU). The fusion removes the separate tanh
+pass and, in bf16, both dtype conversions per layer: the product accumulates in fp32 on the CPU's
+bf16 matrix units and writes
 the bf16 tanh output directly. Neither TorchRL nor eager PyTorch exposes this fusion otherwise,
 hence the hand-written backward (dz = dh * (1 - h**2), dW = h_prev^T dz) on top of it.
 
@@ -19,8 +19,8 @@ parameters and gradients that the optimiser sees stay fp32.
 The whole-batch activations are 5 MB arrays per member and layer in bf16; their first touch
 costs page faults unless freed memory is kept by the allocator (see :mod:`torchrl_sors.trainer.heap`).
 ``_linear_pointwise`` is an internal op of PyTorch's oneDNN backend, not a public API:
-:func:`onednn_available` checks for it, and ``PreferenceLoss(kernel="auto")`` falls back to the
-chunked kernel where it is missing; the tests check both kernels against autograd.
+:func:`onednn_available` checks for it, and ``PreferenceLoss(kernel="auto")`` falls back to
+autograd where it is missing; the tests check the kernel against autograd.
 """
 
 from __future__ import annotations
@@ -108,7 +108,7 @@ class _OneDNNEnsembleRewards(torch.autograd.Function):
             layers = [h]
             # A Python loop over the members (4 iterations of whole-batch, millisecond-long products):
             # the fused op takes 2-D weights only, and the batched-matmul kernels that avoid the loop
-            # (chunked, autograd) measured slower (bf16: 121 and 146 ms against 77 per step).
+            # (a 1024-row chunked kernel, autograd) measured slower (bf16: 121 and 146 ms against 77 per step).
             for w, b in zip(low, bias_t):
                 h = _linear_tanh(h, w[k], None if b is None else b[k])
                 layers.append(h)

@@ -2,9 +2,8 @@
 
 Any TensorDict reward module runs on a selection of its ``in_keys`` (:func:`module_step_rewards`);
 a :class:`~torchrl_sors.RewardEnsemble` runs through one of the ``KERNELS``: "autograd" (the plain
-module, ``torch.autocast`` for bf16), "onednn"
-(:func:`~torchrl_sors.modules.onednn_kernel.onednn_member_rewards`) or "chunked"
-(:func:`~torchrl_sors.modules.chunked_kernel.chunked_member_rewards`), "auto" picking one per device
+module, ``torch.autocast`` for bf16) or "onednn"
+(:func:`~torchrl_sors.modules.onednn_kernel.onednn_member_rewards`), "auto" picking one per device
 (:func:`resolve_kernel`)."""
 
 from __future__ import annotations
@@ -14,7 +13,6 @@ from typing import Literal
 import torch
 from tensordict import TensorDictBase
 
-from torchrl_sors.modules.chunked_kernel import chunked_member_rewards
 from torchrl_sors.modules.onednn_kernel import onednn_available, onednn_member_rewards
 
 __all__ = [
@@ -28,8 +26,8 @@ __all__ = [
     "resolve_kernel",
 ]
 
-Kernel = Literal["auto", "onednn", "chunked", "autograd"]
-KERNELS: tuple[str, ...] = ("auto", "onednn", "chunked", "autograd")
+Kernel = Literal["auto", "onednn", "autograd"]
+KERNELS: tuple[str, ...] = ("auto", "onednn", "autograd")
 
 
 def check_reward_module(module, owner: str) -> None:
@@ -104,11 +102,11 @@ def check_kernel(kernel: str, precision: str, owner: str) -> None:
     """Raises unless ``kernel`` is one of ``KERNELS`` and this PyTorch build runs it at ``precision``.
 
     Examples:
-        >>> check_kernel("chunked", "fp32", "MyLoss")
+        >>> check_kernel("autograd", "fp32", "MyLoss")
         >>> check_kernel("fast", "fp32", "MyLoss")
         Traceback (most recent call last):
         ...
-        ValueError: MyLoss: kernel='fast'; expected one of auto, onednn, chunked, autograd.
+        ValueError: MyLoss: kernel='fast'; expected one of auto, onednn, autograd.
     """
     if kernel not in KERNELS:
         raise ValueError(f"{owner}: kernel={kernel!r}; expected one of {', '.join(KERNELS)}.")
@@ -120,19 +118,19 @@ def resolve_kernel(
     kernel: Kernel = "auto", precision: Literal["fp32", "bf16"] = "fp32", device: torch.device | str = "cpu"
 ) -> Kernel:
     """The kernel a :class:`~torchrl_sors.RewardEnsemble` runs with on ``device``: ``kernel`` itself, or for
-    "auto", "onednn" on a CPU whose PyTorch has it at ``precision``, "chunked" on other CPUs, "autograd" elsewhere.
+    "auto", "onednn" on a CPU whose PyTorch has it at ``precision``, "autograd" elsewhere.
 
     Examples:
         >>> resolve_kernel("auto", device="cuda")
         'autograd'
-        >>> resolve_kernel("chunked", device="cuda")
-        'chunked'
+        >>> resolve_kernel("onednn", device="cuda")
+        'onednn'
     """
     if kernel != "auto":
         return kernel
     if torch.device(device).type != "cpu":
         return "autograd"
-    return "onednn" if onednn_available(precision) else "chunked"
+    return "onednn" if onednn_available(precision) else "autograd"
 
 
 def kernel_member_rewards(
@@ -141,7 +139,6 @@ def kernel_member_rewards(
     kernel: Kernel = "auto",
     *,
     precision: Literal["fp32", "bf16"] = "fp32",
-    chunk_size: int = 1024,
 ) -> torch.Tensor:
     """:meth:`RewardEnsemble.member_rewards <torchrl_sors.RewardEnsemble.member_rewards>` of ``net``, computed
     by ``kernel`` (resolved by :func:`resolve_kernel` on ``x``'s device): ``x`` ``[T, in_features]`` (every
@@ -151,7 +148,7 @@ def kernel_member_rewards(
         >>> import torch
         >>> from torchrl_sors import RewardEnsemble
         >>> net, x = RewardEnsemble(5, num_members=3), torch.randn(8, 5)
-        >>> r = kernel_member_rewards(net, x, "chunked", chunk_size=4)
+        >>> r = kernel_member_rewards(net, x, "onednn")
         >>> r.shape
         torch.Size([3, 8])
         >>> torch.testing.assert_close(r, kernel_member_rewards(net, x, "autograd"))
@@ -159,8 +156,6 @@ def kernel_member_rewards(
     kernel = resolve_kernel(kernel, precision, x.device)
     if kernel == "onednn":
         return onednn_member_rewards(net, x, precision=precision)
-    if kernel == "chunked":
-        return chunked_member_rewards(net, x, chunk_size=chunk_size, precision=precision)
     if precision == "fp32":
         return net.member_rewards(x)
     with torch.autocast(x.device.type, dtype=torch.bfloat16):
@@ -174,7 +169,6 @@ def ensemble_step_rewards(
     kernel: Kernel = "auto",
     *,
     precision: Literal["fp32", "bf16"] = "fp32",
-    chunk_size: int = 1024,
     owner: str = "PreferenceLoss",
 ) -> torch.Tensor:
     """``[K, T]`` rewards of every member of ``net`` on every step of ``x`` ``[T, in_features]``
@@ -186,11 +180,11 @@ def ensemble_step_rewards(
         >>> from torchrl_sors import RewardEnsemble
         >>> net, x = RewardEnsemble(5, num_members=3), torch.randn(6, 5)
         >>> member = torch.tensor([2, 0, 0, 1, 2, 1])
-        >>> own = ensemble_step_rewards(net, x, member, "chunked")
+        >>> own = ensemble_step_rewards(net, x, member, "autograd")
         >>> torch.testing.assert_close(own, net.member_rewards(x)[member, torch.arange(6)])
     """
     if member is None:
-        return kernel_member_rewards(net, x, kernel, precision=precision, chunk_size=chunk_size)
+        return kernel_member_rewards(net, x, kernel, precision=precision)
     num_members = net.num_members
     counts = torch.bincount(member, minlength=num_members)
     if counts.numel() != num_members:
@@ -210,5 +204,5 @@ def ensemble_step_rewards(
         pos = torch.arange(member.numel(), device=member.device) - starts[m_sorted]
         padded = x.new_zeros(num_members, int(counts.max()), x.shape[-1])
         padded[m_sorted, pos] = rows
-        own = kernel_member_rewards(net, padded, kernel, precision=precision, chunk_size=chunk_size)[m_sorted, pos]
+        own = kernel_member_rewards(net, padded, kernel, precision=precision)[m_sorted, pos]
     return own if order is None else torch.empty_like(own).index_copy_(0, order, own)

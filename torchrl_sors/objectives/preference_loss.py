@@ -91,17 +91,14 @@ class PreferenceLoss(LossModule):
             matrix products. "bf16" uses the CPU's bf16 matrix units (about 3 significant digits per
             product); returns and the loss are always summed in fp32. Other modules: "fp32" only.
             Defaults to "fp32".
-        kernel ("auto" | "onednn" | "chunked" | "autograd"): how a
+        kernel ("auto" | "onednn" | "autograd"): how a
             :class:`~torchrl_sors.RewardEnsemble` runs over the batch (other modules: "auto" or
             "autograd", both the module itself under autograd). "onednn":
             :func:`~torchrl_sors.modules.onednn_kernel.onednn_member_rewards`, whole-batch oneDNN products
-            with tanh fused in and a hand-written backward (CPU). "chunked":
-            :func:`~torchrl_sors.modules.chunked_kernel.chunked_member_rewards`, ``chunk_size`` rows per
-            member at a time with a hand-written backward. "autograd": the plain module
-            (``torch.autocast`` for bf16). All three compute the same values in fp32 (to float
-            summation order). "auto" (default) takes "onednn" on a CPU whose PyTorch has it,
-            "chunked" on other CPUs and "autograd" elsewhere.
-        chunk_size (int): rows per member per chunk of the "chunked" kernel. Defaults to 1024.
+            with tanh fused in and a hand-written backward (CPU). "autograd": the plain module
+            (``torch.autocast`` for bf16). Both compute the same values in fp32 (to float summation
+            order). "auto" (default) takes "onednn" on a CPU whose PyTorch has it at ``precision``
+            and "autograd" elsewhere.
         check_finite (bool): raise ``FloatingPointError`` on a non-finite loss. Defaults to True.
         check_inputs (bool): refuse (``ValueError``) a sample that is not whole pairs (groups) of
             episodes: ids with gaps or beyond ``num_episodes``, an episode split into several
@@ -190,7 +187,6 @@ class PreferenceLoss(LossModule):
         reduction: Literal["mean", "sum", "none"] = "mean",
         precision: Literal["fp32", "bf16"] = "fp32",
         kernel: Kernel = "auto",
-        chunk_size: int = 1024,
         check_finite: bool = True,
         check_inputs: bool = True,
         group_size: int = 2,
@@ -218,8 +214,6 @@ class PreferenceLoss(LossModule):
         self.num_episodes = num_episodes
         self.reduction = reduction
         self.precision = precision
-        if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
-            raise ValueError(f"PreferenceLoss: chunk_size={chunk_size!r} must be a positive integer.")
         check_kernel(kernel, precision, "PreferenceLoss")
         self.is_ensemble = isinstance(reward_network, RewardEnsemble)
         if not self.is_ensemble:  # any TensorDict module: plain autograd, fp32
@@ -236,7 +230,6 @@ class PreferenceLoss(LossModule):
                     "precision='fp32' (use torch.autocast in its forward for lower precision)."
                 )
         self.kernel = kernel
-        self.chunk_size = chunk_size
         self.check_finite = check_finite
         self.check_inputs = check_inputs
 
@@ -324,9 +317,7 @@ class PreferenceLoss(LossModule):
             )
         if self.is_ensemble:
             x = self.reward_network.inputs(tensordict).reshape(episode_id.numel(), -1)
-            rewards = ensemble_step_rewards(
-                self.reward_network, x, member, self.kernel, precision=self.precision, chunk_size=self.chunk_size
-            )
+            rewards = ensemble_step_rewards(self.reward_network, x, member, self.kernel, precision=self.precision)
         else:
             if member is not None:
                 raise ValueError(

@@ -47,7 +47,6 @@ def make_reward_source(cfg, env, storage) -> RewardSource:
             rc,
             seed=cfg.seed,
             capacity=cfg.buffer_size,
-            flush_denormal=cfg.flush_denormal,
             device=cfg.device,
         )
     if rc.source == Choice.rrd:

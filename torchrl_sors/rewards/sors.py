@@ -36,7 +36,7 @@ class SORSReward(RewardSource):
     buffer over ``storage`` that draws with it), ``learner`` (a :class:`RewardLearner`),
     ``reward_net`` (the relabelling net; a copy of the trained one if ``rc.concurrent``),
     ``relabel`` (a :class:`RewardRelabel` of it) and ``relabel_cache`` (a :class:`RelabelCache`
-    over it with ``rc.relabel_cache``, else None: then append ``relabel`` to the agent's buffer).
+    over it: each stored row's r_theta computed once per reward round, through ``relabel``).
     The trainer builds it; see :class:`~torchrl_sors.trainer.Trainer` for a run.
 
     Examples:
@@ -98,7 +98,6 @@ class SORSReward(RewardSource):
             discount=rc.discount,
             precision=rc.precision,
             kernel=rc.kernel,
-            chunk_size=rc.chunk_size,
             group_size=rc.group_size,
         )
         decay = [p for n, p in net.named_parameters() if not n.endswith("bias")]
@@ -119,22 +118,15 @@ class SORSReward(RewardSource):
         self.reward_net = self.learner.reward_net  # relabels; a copy of the trained net if concurrent
         self.relabel = RewardRelabel(self.reward_net)  # fresh r_theta on every batch ...
         # ... computed once per stored row and reward round
-        self.relabel_cache = RelabelCache(self.relabel, capacity) if rc.relabel_cache else None
+        self.relabel_cache = RelabelCache(self.relabel, capacity)
         self.storage, self.update_every, self.kendall_episodes = storage, rc.update_every, rc.kendall_episodes
 
     # ---- the reward-source protocol ------------------------------------------------------------
-    def agent_buffer(self, storage: Storage) -> TensorDictReplayBuffer:
-        buffer = TensorDictReplayBuffer(storage=storage)
-        if self.relabel_cache is None:
-            buffer.append_transform(self.relabel)  # r_theta on every batch
-        return buffer
-
     def write_lock(self):
         return self.pairs.lock  # a concurrent reward learner gathers pairs meanwhile
 
     def written(self, index: torch.Tensor) -> None:
-        if self.relabel_cache is not None:
-            self.relabel_cache.invalidate(index)  # rows replaced once the storage is full
+        self.relabel_cache.invalidate(index)  # rows replaced once the storage is full
 
     @property
     def ready(self) -> bool:
@@ -157,16 +149,13 @@ class SORSReward(RewardSource):
         return metrics
 
     def _round_done(self, done: dict[str, float]) -> dict[str, float]:
-        if self.relabel_cache is not None:
-            self.relabel_cache.invalidate()  # the relabelling net has new weights
+        self.relabel_cache.invalidate()  # the relabelling net has new weights
         self.updates += done["steps"]
         metrics = {f"reward/{k}": done[k] for k in ("loss", "accuracy", "return_gap")}
         metrics.update(reward_diagnostics(self, self.storage, self.kendall_episodes))
         return metrics
 
     def sample(self, buffer: TensorDictReplayBuffer, batch_size: int) -> TensorDictBase:
-        if self.relabel_cache is None:
-            return buffer.sample(batch_size=batch_size)
         data, info = buffer.sample(batch_size=batch_size, return_info=True)
         return self.relabel_cache(data, info["index"])
 
@@ -174,8 +163,6 @@ class SORSReward(RewardSource):
         return [self.pairs]
 
     def counters(self) -> dict[str, float]:
-        if self.relabel_cache is None:
-            return {}
         return {"counters/relabelled_rows": self.relabel_cache.computed_rows}  # this session's rows
 
     def close(self) -> None:
@@ -187,15 +174,16 @@ class SORSReward(RewardSource):
 
     def state_dict(self) -> dict:
         """The learner's, the sampler's and the cache's state (a round in flight is finished first)."""
-        state = {"reward_learner": self.learner.state_dict(), "pair_sampler": self.pairs.state_dict()}
-        if self.relabel_cache is not None:
-            state["relabel_cache"] = self.relabel_cache.state_dict()
-        return state
+        return {
+            "reward_learner": self.learner.state_dict(),
+            "pair_sampler": self.pairs.state_dict(),
+            "relabel_cache": self.relabel_cache.state_dict(),
+        }
 
     def load_state_dict(self, state: dict) -> None:
         self.pairs.load_state_dict(state["pair_sampler"])
         self.learner.load_state_dict(state["reward_learner"])
         if "pair_rng" in state and self.pairs.generator is not None:  # checkpoints of earlier versions
             self.pairs.generator.set_state(state["pair_rng"])
-        if self.relabel_cache is not None and "relabel_cache" in state:  # else every row is recomputed
+        if "relabel_cache" in state:  # else every row is recomputed
             self.relabel_cache.load_state_dict(state["relabel_cache"])

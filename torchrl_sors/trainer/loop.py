@@ -12,14 +12,13 @@ on its own schedule (SORS: ``reward.steps_per_update`` SGD steps of the preferen
 
 from __future__ import annotations
 
-import functools
 import time
 import uuid
 from pathlib import Path
 
 import torch
 from torchrl._utils import timeit
-from torchrl.collectors import AsyncCollector, Collector
+from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage
 from torchrl.envs import ExplorationType, set_exploration_type
 from tqdm import tqdm
@@ -76,9 +75,11 @@ class Trainer:
         check_device_available(cfg.device)
         self.cfg, self.run_dir = cfg, Path(run_dir)
         torch.set_num_threads(cfg.num_threads or default_threads(cfg))
-        torch.set_flush_denormal(cfg.flush_denormal)  # this thread's; RewardLearner sets its own
-        if cfg.keep_freed_memory:
-            keep_freed_memory()  # process-wide
+        # Saturating tanh nets make denormal fp32 values: flushed to zero they cost nothing (this
+        # thread's setting; RewardLearner sets its own). glibc keeps freed memory mapped (process-wide):
+        # each reward step's multi-megabyte arrays are not page-faulted afresh. docs/speed.md: figures.
+        torch.set_flush_denormal(True)
+        keep_freed_memory()
         torch.manual_seed(cfg.seed)
         self.env = make_env(cfg.env, seed=cfg.seed, device=cfg.device)
         self.eval_env = make_env(cfg.env, seed=cfg.seed + 1_000_003, num_envs=1, device=cfg.device)
@@ -166,21 +167,13 @@ class Trainer:
             "total_frames": cfg.total_steps - self.env_steps,
             "init_random_frames": cfg.warmup_steps - self.env_steps if random_warmup else None,
         }
-        if not cfg.async_collection and self._lean_collection():
+        if self._lean_collection():
             return LeanCollector(self.env, self.agent.collect_policy, **kwargs)  # Collector's batches, ~3x cheaper
         kwargs["exploration_type"] = ExplorationType.RANDOM
         # TorchRL 0.15 warns (FutureWarning) on every Collector that the env lacks an InitTracker,
         # which only recurrent policies need; False keeps the env as it is and the warning away.
         kwargs["auto_register_policy_transforms"] = False
-        if not cfg.async_collection:
-            return Collector(self.env, self.agent.collect_policy, **kwargs)
-        # The env steps in a worker process (another core) while the updates run here, so each
-        # batch comes from a policy up to one round of updates older than in the plain loop.
-        seed = cfg.seed + self.env_steps
-        collector = AsyncCollector(functools.partial(_worker_env, cfg.env, seed), self.agent.collect_policy, **kwargs)
-        collector.set_seed(seed)
-        self.agent.bind()  # TorchRL may have moved the policy's parameters to shared memory
-        return collector
+        return Collector(self.env, self.agent.collect_policy, **kwargs)
 
     def _lean_collection(self) -> bool:
         """``collection=lean`` (refused with the reason where it cannot step this env) or ``auto``."""
@@ -307,9 +300,3 @@ class Trainer:
 
     def save(self) -> Path:
         return save_checkpoint(self.run_dir / "checkpoints", self.env_steps, self.state_dict())
-
-
-def _worker_env(cfg, seed: int):
-    """The training env in an asynchronous collector's worker process, on one thread."""
-    torch.set_num_threads(1)
-    return make_env(cfg, seed=seed)
