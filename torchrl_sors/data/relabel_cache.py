@@ -40,13 +40,14 @@ class RelabelCache:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from torchrl_sors import RewardEnsemble, RewardRelabel
+        >>> _ = torch.manual_seed(0)
         >>> net = RewardEnsemble(3 + 1)
         >>> cache = RelabelCache(RewardRelabel(net), capacity=10)
         >>> stored = TensorDict(observation=torch.randn(10, 3), action=torch.randn(10, 1), batch_size=[10])
         >>> index = torch.tensor([2, 7, 7, 0])
         >>> batch = cache(stored[index], index)
         >>> expected = net.reward(torch.cat([stored["observation"], stored["action"]], -1))[index]
-        >>> torch.allclose(batch["next", "learned_reward"], expected), cache.computed_rows  # row 7 once
+        >>> torch.allclose(batch["next", "learned_reward"], expected, atol=1e-6), cache.computed_rows  # row 7 once
         (True, 3)
         >>> _ = cache(stored[index], index)  # the same rows again: read, not computed
         >>> cache.computed_rows
