@@ -39,6 +39,9 @@ class Agent:
         """One round of updates, each on a batch from ``sample(batch_size)``; returns metrics."""
         raise NotImplementedError
 
+    def begin_session(self) -> None:
+        """Called when training (re)starts in this process; SAC times its first, compiling update apart."""
+
     def parameters(self):
         raise NotImplementedError
 

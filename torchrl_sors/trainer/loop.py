@@ -124,8 +124,7 @@ class Trainer:
         for index in self.reward.episode_indexes():  # a new collector restarts its trajectory ids
             index.drop_open_episodes()  # open episodes never end
         collector = self._make_collector()
-        if hasattr(self.agent, "begin_session"):
-            self.agent.begin_session()
+        self.agent.begin_session()
         bar = tqdm(total=cfg.total_steps, initial=self.env_steps, unit="step", disable=not cfg.logger.progress)
         if self.env_steps == 0:
             self._evaluate()  # the untrained policy: where every curve starts
