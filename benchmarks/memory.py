@@ -26,7 +26,7 @@ def fill_and_measure(mode: str, steps: int) -> None:
     from torchrl_sors import PreferenceLoss, RewardEnsemble, TrajectoryPairSampler
     from torchrl_sors.config import EnvConfig
     from torchrl_sors.envs import make_env
-    from torchrl_sors.trainer.heap import keep_freed_memory
+    from torchrl_sors.trainer.malloc import keep_freed_memory
 
     keep_freed_memory()
 

@@ -24,11 +24,12 @@ from omegaconf import OmegaConf
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_sors import PreferenceLoss, RewardEnsemble, TrajectoryPairSampler, episode_returns
-from torchrl_sors.config import TrainConfig, apply_preset
+from torchrl_sors.config import apply_preset
 from torchrl_sors.envs import make_env
 from torchrl_sors.rewards.diagnostics import kendall_tau
+from torchrl_sors.saved_config import load_saved
 from torchrl_sors.trainer.checkpoint import latest_checkpoint, load_checkpoint
-from torchrl_sors.trainer.heap import keep_freed_memory
+from torchrl_sors.trainer.malloc import keep_freed_memory
 
 
 def main() -> None:
@@ -39,7 +40,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     keep_freed_memory()  # as the trainer's default
-    cfg = apply_preset(OmegaConf.to_object(OmegaConf.merge(TrainConfig, OmegaConf.load(args.run_dir / "config.yaml"))))
+    cfg = apply_preset(OmegaConf.to_object(load_saved(args.run_dir / "config.yaml")[0]))
     state = load_checkpoint(latest_checkpoint(args.run_dir / "checkpoints"))
     storage = LazyTensorStorage(cfg.buffer_size)
     TensorDictReplayBuffer(storage=storage).load_state_dict(state["replay_buffer"])

@@ -26,7 +26,7 @@ from tensordict import TensorDict
 
 from torchrl_sors import PreferenceLoss, RewardEnsemble
 from torchrl_sors.modules.onednn_kernel import onednn_available
-from torchrl_sors.trainer.heap import keep_freed_memory
+from torchrl_sors.trainer.malloc import keep_freed_memory
 
 
 def make_sample(in_features: int, *, num_pairs=10, members=4, length=1000) -> TensorDict:

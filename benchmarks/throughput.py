@@ -25,7 +25,7 @@ from torchrl._utils import timeit  # noqa: E402
 from torchrl_sors.config import TrainConfig, apply_preset  # noqa: E402
 from torchrl_sors.trainer import Trainer  # noqa: E402
 
-PHASES = ("sac_update", "sac_sample", "reward_update", "reward_wait", "replay_extend", "logging")
+PHASES = ("agent_update", "agent_sample", "reward_update", "reward_wait", "replay_extend", "logging")
 
 
 class TimedTrainer(Trainer):
@@ -79,7 +79,7 @@ def main() -> None:
     (t0, s0, p0), (t1, s1, p1) = trainer.marks["start"], trainer.marks["end"]
     wall = t1 - t0
     split = {k: p1.get(k, 0.0) - p0.get(k, 0.0) for k in PHASES}
-    split["sac_update"] -= split["sac_sample"]  # sampling is timed inside the SAC update round
+    split["agent_update"] -= split["agent_sample"]  # sampling is timed inside the agent update round
     split["collect"] = wall - sum(split.values())
     parts = " ".join(f"{k}={v:.1f}s" for k, v in split.items())
     extra = f" {' '.join(args.overrides)}" if args.overrides else ""

@@ -33,11 +33,11 @@ def main(total_frames=6000, warmup=2000, reward_every=1000, reward_steps=100, sa
     sac_rb = TensorDictReplayBuffer(storage=storage, batch_size=100)
     pairs = TrajectoryPairSampler(num_pairs=10, num_members=4)
     pair_rb = TensorDictReplayBuffer(storage=storage, sampler=pairs, batch_size=pairs.num_pairs)
-    reward_net = RewardEnsemble.from_env(env)
-    sac_rb.append_transform(RewardRelabel(reward_net))  # fresh r_theta on every SAC batch
+    reward_network = RewardEnsemble.from_env(env)
+    sac_rb.append_transform(RewardRelabel(reward_network))  # fresh r_theta on every SAC batch
 
-    pref_loss = PreferenceLoss(reward_net)
-    reward_optim = torch.optim.AdamW(reward_net.parameters(), lr=1e-3, weight_decay=1e-5)
+    pref_loss = PreferenceLoss(reward_network)
+    reward_optim = torch.optim.AdamW(reward_network.parameters(), lr=1e-3, weight_decay=1e-5)
     sac_loss = SACLoss(actor, qvalue, num_qvalue_nets=2, action_spec=env.action_spec)
     sac_loss.set_keys(reward="learned_reward")  # SAC never sees the env reward
     sac_loss.make_value_estimator(gamma=0.99)

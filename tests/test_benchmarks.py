@@ -30,7 +30,7 @@ def test_collection_floor_benchmark_prints_its_four_loops():
 
 def test_throughput_benchmark_reports_steps_and_split():
     out = run("throughput.py", "--algo", "sac", "--steps", "100")
-    assert "env steps/s over 100 steps" in out and "sac_update=" in out and "collect=" in out
+    assert "env steps/s over 100 steps" in out and "agent_update=" in out and "collect=" in out
     assert "start-up (imports, env, nets)" in out
 
 
@@ -65,7 +65,11 @@ def test_reward_alignment_restores_a_sors_run_and_agrees_with_its_own_diagnostic
     index, episode_id, _ = trainer.reward.pairs.latest_episodes(cfg.reward.kendall_episodes)
     steps = trainer.storage[index]
     learned = (
-        trainer.reward.reward_net.reward(trainer.reward.reward_net.inputs(steps)).reshape(-1).detach().double().numpy()
+        trainer.reward.reward_network.reward(trainer.reward.reward_network.inputs(steps))
+        .reshape(-1)
+        .detach()
+        .double()
+        .numpy()
     )
     true = steps["next", "dense_reward"].reshape(-1).double().numpy()
     assert a["steps"] == len(true) and np.isclose(a["step_r"], np.corrcoef(learned, true)[0, 1])

@@ -5,11 +5,11 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import GymEnv, TransformedEnv
 
 from tests.random_episodes import dense_returns, random_hopper_batches
-from torchrl_sors import EpisodeStepSampler, GuidanceReward, TrajectoryPairSampler
+from torchrl_sors import GuidanceReward, TrajectoryPairSampler, TrajectoryStepSampler
 
 
 def ircr_buffer(capacity, batch_size=64, **sampler_kwargs):
-    sampler = EpisodeStepSampler(**sampler_kwargs)
+    sampler = TrajectoryStepSampler(**sampler_kwargs)
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(capacity), sampler=sampler, batch_size=batch_size)
     rb.append_transform(GuidanceReward(sampler))
     return sampler, rb
@@ -79,7 +79,7 @@ def test_circularly_overwritten_episodes_leave_the_draws_and_the_range():
     new_episode = torch.isin(index, torch.tensor([8, 9, 0]))
     assert (g[new_episode] == 1.0).all() and (g[~new_episode] == 0.0).all()  # range [2, 10]: 1.0 is gone
     # the bookkeeping survives a save and restore
-    restored = EpisodeStepSampler()
+    restored = TrajectoryStepSampler()
     restored.load_state_dict(sampler.state_dict())
     assert restored.complete_episodes().returns.tolist() == [2.0, 10.0]
 

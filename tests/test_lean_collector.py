@@ -80,7 +80,7 @@ def test_trainer_runs_are_identical_with_lean_and_torchrl_collection(tmp_path):
     for collection in ("lean", "torchrl"):
         trainer = Trainer(tiny_config(collection=collection), tmp_path / collection)
         trainer.train()
-        assert trainer.sac_updates > 0 and trainer.reward_updates > 0
+        assert trainer.agent_updates > 0 and trainer.reward_updates > 0
         trainers[collection] = trainer
     lean, ref = trainers["lean"], trainers["torchrl"]
     n = len(ref.storage)
@@ -89,7 +89,7 @@ def test_trainer_runs_are_identical_with_lean_and_torchrl_collection(tmp_path):
         assert torch.equal(lean.storage[:n][key], ref.storage[:n][key]), key
     for a, b in zip(lean.agent.loss.parameters(), ref.agent.loss.parameters(), strict=True):
         assert torch.equal(a, b)
-    for a, b in zip(lean.reward.reward_net.parameters(), ref.reward.reward_net.parameters(), strict=True):
+    for a, b in zip(lean.reward.reward_network.parameters(), ref.reward.reward_network.parameters(), strict=True):
         assert torch.equal(a, b)
 
 

@@ -65,7 +65,7 @@ def test_issue19_item15_tensorboard_backend_writes_events_tensorboard_reads_besi
     board = tensorboard_scalars(run_dir, "eval/true_return")
     assert [s for s, _ in board] == [s for s, _ in csv] == [0, 500, 1000]
     assert [v for _, v in board] == pytest.approx([v for _, v in csv], rel=1e-5)
-    assert tensorboard_scalars(run_dir, "counters/sac_updates") == scalars(run_dir, "counters/sac_updates")
+    assert tensorboard_scalars(run_dir, "counters/agent_updates") == scalars(run_dir, "counters/agent_updates")
     assert list((run_dir / "wandb").glob("offline-run-*"))  # the default loggers are still there
 
 
@@ -84,8 +84,8 @@ def test_issue19_item15_resumed_run_appends_to_tensorboard_as_one_series(smoke_r
     board = tensorboard_scalars(run_dir, "eval/true_return")
     assert [s for s, _ in board] == [s for s, _ in csv] == [0, 500, 1000]
     assert [v for _, v in board] == pytest.approx([v for _, v in csv], rel=1e-5)
-    assert [s for s, _ in tensorboard_scalars(run_dir, "counters/sac_updates")] == [
-        s for s, _ in scalars(run_dir, "counters/sac_updates")
+    assert [s for s, _ in tensorboard_scalars(run_dir, "counters/agent_updates")] == [
+        s for s, _ in scalars(run_dir, "counters/agent_updates")
     ]
 
 

@@ -85,7 +85,7 @@ def test_the_trainer_gives_the_agent_the_current_reward_of_every_row(tmp_path, c
     assert trainer.reward_updates > 0 and trainer.reward.relabel_cache is not None
     for _ in range(3):
         batch = trainer._agent_sample(512)
-        torch.testing.assert_close(batch[KEY], _fresh(trainer.reward.reward_net, batch), rtol=0, atol=1e-6)
-    draws = trainer.sac_updates * cfg.sac.batch_size + 3 * 512
+        torch.testing.assert_close(batch[KEY], _fresh(trainer.reward.reward_network, batch), rtol=0, atol=1e-6)
+    draws = trainer.agent_updates * cfg.agent.batch_size + 3 * 512
     assert trainer.reward.relabel_cache.computed_rows < draws
     trainer.reward.learner.close()

@@ -42,18 +42,20 @@ def test_concurrent_round_trains_the_same_weights_and_publishes_only_on_collect(
     torch.manual_seed(0)
     net = RewardEnsemble(6)
     plain, background = make_learner(copy.deepcopy(net), concurrent=False), make_learner(net, concurrent=True)
-    initial = params(background.reward_net)
+    initial = params(background.reward_network)
     for learner in (plain, background):
         learner.submit()
     background.wait()  # finished but not collected: the relabelling copy is untouched
-    for p, q in zip(params(background.reward_net), initial):
+    for p, q in zip(params(background.reward_network), initial):
         torch.testing.assert_close(p, q, rtol=0, atol=0)
     done_plain, done_background = plain.collect(), background.collect()
     assert done_plain == done_background and done_plain["steps"] == 4
-    for p, q, r in zip(params(plain.trained_net), params(background.trained_net), params(background.reward_net)):
+    for p, q, r in zip(
+        params(plain.trained_network), params(background.trained_network), params(background.reward_network)
+    ):
         torch.testing.assert_close(p, q, rtol=0, atol=0)  # same ops on the same samples
         torch.testing.assert_close(q, r, rtol=0, atol=0)  # published
-    assert plain.reward_net is plain.trained_net and background.reward_net is not background.trained_net
+    assert plain.reward_network is plain.trained_network and background.reward_network is not background.trained_network
     assert background.collect() is None  # nothing pending
     background.close()
 
@@ -86,10 +88,10 @@ def test_state_keeps_a_finished_uncollected_round():
     restored = make_learner(RewardEnsemble(6), concurrent=True)
     restored.load_state_dict(state)
     assert restored.pending
-    for p, q in zip(params(restored.trained_net), params(learner.trained_net)):
+    for p, q in zip(params(restored.trained_network), params(learner.trained_network)):
         torch.testing.assert_close(p, q, rtol=0, atol=0)
     assert restored.collect()["steps"] == 4
-    for p, q in zip(params(restored.reward_net), params(learner.trained_net)):
+    for p, q in zip(params(restored.reward_network), params(learner.trained_network)):
         torch.testing.assert_close(p, q, rtol=0, atol=0)
     learner.close()
     restored.close()

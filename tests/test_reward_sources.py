@@ -24,7 +24,7 @@ def test_every_reward_source_and_agent_trains_checkpoints_and_resumes(tmp_path, 
     cfg = _cfg(source, agent)
     trainer = Trainer(cfg, tmp_path)
     trainer.train()
-    assert trainer.sac_updates > 0  # the agent learned
+    assert trainer.agent_updates > 0  # the agent learned
     learned = source in (RewardSource.sors, RewardSource.rrd)
     assert (trainer.reward_updates > 0) == learned
     assert latest_checkpoint(tmp_path / "checkpoints") is not None
@@ -38,8 +38,8 @@ def test_every_reward_source_and_agent_trains_checkpoints_and_resumes(tmp_path, 
     resumed = Trainer(cfg, tmp_path)
     assert resumed.env_steps == 1000
     resumed.train()
-    assert resumed.env_steps == 1500 and resumed.sac_updates > trainer.sac_updates
-    if cfg.agent == Agent.td3:
+    assert resumed.env_steps == 1500 and resumed.agent_updates > trainer.agent_updates
+    if cfg.agent.name == Agent.td3:
         assert "td3/loss_qvalue" in resumed._metrics and "td3/loss_actor" in resumed._metrics
 
 
@@ -65,7 +65,7 @@ def test_the_agent_reads_its_source_s_reward_and_nothing_else(tmp_path, source):
     cfg = _cfg(source, Agent.sac, total_steps=600)
     trainer = Trainer(cfg, tmp_path)
     trainer.train()
-    clean_sample = trainer.sac_rb.sample
+    clean_sample = trainer.agent_rb.sample
     read = REWARD_SOURCES[source].key
 
     def poisoned(keys):
@@ -77,9 +77,9 @@ def test_the_agent_reads_its_source_s_reward_and_nothing_else(tmp_path, source):
 
         return sample
 
-    trainer.sac_rb.sample = poisoned({"learned_reward", "reward", "dense_reward", "guidance_reward"} - {read})
+    trainer.agent_rb.sample = poisoned({"learned_reward", "reward", "dense_reward", "guidance_reward"} - {read})
     trainer.agent.update_round(trainer._agent_sample)
-    trainer.sac_rb.sample = poisoned([read])
+    trainer.agent_rb.sample = poisoned([read])
     with pytest.raises(FloatingPointError, match="non-finite SAC loss"):
         trainer.agent.update_round(trainer._agent_sample)
 
@@ -94,7 +94,7 @@ def test_listwise_groups_train_through_the_trainer(tmp_path):
     trainer.train()
     assert isinstance(trainer.reward.pairs, TrajectoryGroupSampler) and trainer.reward.pairs.group_size == 4
     assert trainer.reward.learner.loss.group_size == 4
-    assert trainer.reward_updates > 0 and trainer.sac_updates > 0
+    assert trainer.reward_updates > 0 and trainer.agent_updates > 0
     assert 0.0 <= trainer._metrics["reward/accuracy"] <= 1.0
     with pytest.raises(ValueError, match="group_size=1 must be an integer >= 2"):
         RewardConfig(group_size=1)

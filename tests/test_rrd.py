@@ -6,7 +6,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import MLP
 
 from tests.random_episodes import random_hopper_batches
-from torchrl_sors import EpisodeIndex, EpisodeSubsetSampler, ReturnDecompositionLoss
+from torchrl_sors import EpisodeIndex, ReturnDecompositionLoss, TrajectorySubsetSampler
 
 
 def _episodes(lengths, returns, first_traj=0):
@@ -28,7 +28,7 @@ def _episodes(lengths, returns, first_traj=0):
 
 
 def test_sampler_layout_subset_rules_and_uniform_episodes(tmp_path):
-    sampler = EpisodeSubsetSampler(subset_size=4, generator=torch.Generator().manual_seed(0))
+    sampler = TrajectorySubsetSampler(subset_size=4, generator=torch.Generator().manual_seed(0))
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), sampler=sampler, batch_size=3000)
     rb.extend(_episodes([2, 5, 9, 6], [1.0, 2.0, 3.0, 9.0])[:-1])  # rows 0-1 | 2-6 | 7-15 | 16-20 open
     length_of_row = torch.tensor([2] * 2 + [5] * 5 + [9] * 9)
@@ -57,7 +57,7 @@ def test_sampler_layout_subset_rules_and_uniform_episodes(tmp_path):
     assert (long_steps - 4 / 9).abs().max() < 0.06, long_steps
     # saved and restored with the generator: the same draws
     sampler.dumps(tmp_path)
-    restored = EpisodeSubsetSampler(subset_size=4)
+    restored = TrajectorySubsetSampler(subset_size=4)
     restored.loads(tmp_path)
     assert torch.equal(restored.sample(rb.storage, 50)[0], sampler.sample(rb.storage, 50)[0])
 
@@ -90,12 +90,12 @@ def test_loss_value_on_a_hand_computed_case():
 def test_errors_name_the_problem():
     for bad in (0, -1, 2.5, True):
         with pytest.raises(ValueError, match=f"subset_size={bad!r}"):
-            EpisodeSubsetSampler(subset_size=bad)
+            TrajectorySubsetSampler(subset_size=bad)
     with pytest.raises(ValueError, match="reduction='avg'"):
         ReturnDecompositionLoss(_identity_reward(), reduction="avg")
     with pytest.raises(TypeError, match="in_keys and out_keys"):
         ReturnDecompositionLoss(torch.nn.Linear(2, 1))
-    sampler = EpisodeSubsetSampler()
+    sampler = TrajectorySubsetSampler()
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(10), sampler=sampler, batch_size=2)
     rb.extend(_episodes([3], [1.0])[:2])
     assert not sampler.ready
@@ -125,7 +125,7 @@ def test_learned_reward_predicts_held_out_hopper_returns_far_better_than_a_const
     episode length), and correlate with the true per-step (dense) reward."""
     torch.manual_seed(0)
     train, held_out = random_hopper_batches(2000, seed=0, frames_per_batch=500), random_hopper_batches(1000, seed=1)
-    sampler = EpisodeSubsetSampler(subset_size=8, generator=torch.Generator().manual_seed(0))
+    sampler = TrajectorySubsetSampler(subset_size=8, generator=torch.Generator().manual_seed(0))
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(10_000), sampler=sampler, batch_size=32)
     for batch in train:
         rb.extend(batch)

@@ -6,7 +6,16 @@ from torchrl.envs import DoubleToFloat, GymEnv, TransformedEnv
 
 from tests.test_trainer import tiny_config
 from torchrl_sors.agents.td3 import TD3Agent
-from torchrl_sors.config import Agent, EnvConfig, Preset, RewardSource, SACConfig, TD3Config, TrainConfig, apply_preset
+from torchrl_sors.config import (
+    Agent,
+    AgentConfig,
+    EnvConfig,
+    Preset,
+    RewardSource,
+    TD3Config,
+    TrainConfig,
+    apply_preset,
+)
 from torchrl_sors.trainer import Trainer
 
 
@@ -24,7 +33,7 @@ def test_issue19_item4_target_smoothing_noise_is_in_half_ranges_on_humanoid():
     # at 0.5 * 0.4 = 0.2, not N(0, 0.2) clipped at 0.5 (where only the action bounds would clip it).
     env = _gym("Humanoid-v5")
     cfg = TD3Config(hidden_sizes=[])  # linear actor and Q-nets: their target outputs can be set exactly
-    agent = TD3Agent(env, cfg, SACConfig(), reward_key="reward")
+    agent = TD3Agent(env, cfg, AgentConfig(), reward_key="reward")
     low, high = env.action_spec_unbatched.space.low, env.action_spec_unbatched.space.high
     centre, half_range = (high + low) / 2, (high - low) / 2
     assert torch.allclose(half_range, torch.full_like(half_range, 0.4))
@@ -55,11 +64,13 @@ def test_issue19_item4_target_smoothing_noise_is_in_half_ranges_on_humanoid():
 @pytest.mark.parametrize("preset", [Preset.released, Preset.paper])
 def test_issue19_item5_td3_warm_up_policy_is_random_under_both_presets(preset):
     env = EnvConfig(name="hopper", id="Hopper-v5")
-    td3 = apply_preset(TrainConfig(env=env, agent=Agent.td3, preset=preset))
-    sac = apply_preset(TrainConfig(env=env, agent=Agent.sac, preset=preset))
+    td3 = apply_preset(TrainConfig(env=env, agent=AgentConfig(name=Agent.td3), preset=preset))
+    sac = apply_preset(TrainConfig(env=env, agent=AgentConfig(name=Agent.sac), preset=preset))
     assert td3.warmup_policy == "random"
     assert sac.warmup_policy == ("policy" if preset == Preset.released else "random")  # SAC keeps the preset's
-    chosen = apply_preset(TrainConfig(env=env, agent=Agent.td3, preset=preset, warmup_policy="policy"))
+    chosen = apply_preset(
+        TrainConfig(env=env, agent=AgentConfig(name=Agent.td3), preset=preset, warmup_policy="policy")
+    )
     assert chosen.warmup_policy == "policy"  # an explicit choice is kept
 
 
@@ -95,7 +106,7 @@ def _snapshot(agent: TD3Agent) -> dict:
 def test_issue19_item16_actor_and_targets_update_only_every_policy_delay_th_update(policy_delay):
     env = _gym("Hopper-v5")
     cfg = TD3Config(hidden_sizes=[16, 16], policy_delay=policy_delay)
-    agent = TD3Agent(env, cfg, SACConfig(), reward_key="reward")
+    agent = TD3Agent(env, cfg, AgentConfig(), reward_key="reward")
     torch.manual_seed(0)
     batch = env.rollout(32, agent.collect_policy, break_when_any_done=False)
     for update in range(1, 3 * policy_delay + 1):

@@ -41,7 +41,7 @@ def test_smoke_run_updates_reward_and_sac_and_writes_logs_and_checkpoint(tmp_pat
     out = train(*SMOKE, f"hydra.run.dir={run_dir}", cwd=tmp_path)
     assert "done: 1500 env steps" in out.stdout
     assert scalars(run_dir, "counters/reward_updates")[-1][1] >= 1
-    assert scalars(run_dir, "counters/sac_updates")[-1][1] >= 1
+    assert scalars(run_dir, "counters/agent_updates")[-1][1] >= 1
     steps = [s for s, _ in scalars(run_dir, "eval/true_return")]
     assert steps == [0, 500, 1000, 1500]
     for name in ("reward/accuracy", "reward/kendall_tau", "sac/loss_qvalue", "sac/alpha", "train/true_return"):
@@ -61,10 +61,10 @@ def test_reward_and_agent_choices_run_and_sweep_into_named_dirs_and_one_plot(tmp
     runs = sorted(p.name for p in sweep.iterdir() if (p / "checkpoints" / "latest").exists())
     assert runs == ["0_hopper_rrd_td3_seed0", "1_hopper_ircr_td3_seed0"]
     saved = OmegaConf.load(sweep / runs[0] / "config.yaml")
-    assert (saved.reward.source, saved.agent, saved.algo) == ("rrd", "td3", None)
+    assert (saved.reward.source, saved.agent.name, saved.algo) == ("rrd", "td3", None)
     assert scalars(sweep / runs[0], "counters/reward_updates")[-1][1] >= 1
     for run in runs:
-        assert scalars(sweep / run, "counters/sac_updates")[-1][1] >= 1
+        assert scalars(sweep / run, "counters/agent_updates")[-1][1] >= 1
         assert scalars(sweep / run, "td3/loss_qvalue")
     out = subprocess.run(
         [sys.executable, "-m", "torchrl_sors.plot", str(sweep), "--out", str(tmp_path / "fig.png")],
@@ -97,7 +97,7 @@ def test_sigkill_then_resume_continues_to_the_end_with_one_log(tmp_path):
     out = train(f"resume={run_dir}", cwd=tmp_path)
     assert "done: 3000 env steps" in out.stdout
     assert [s for s, _ in scalars(run_dir, "eval/true_return")] == [0, 500, 1000, 1500, 2000, 2500, 3000]
-    updates = scalars(run_dir, "counters/sac_updates")
+    updates = scalars(run_dir, "counters/agent_updates")
     assert [s for s, _ in updates] == list(range(250, 3001, 250))  # one row per step, no duplicates
     assert all(b[1] > a[1] for a, b in zip(updates, updates[1:]) if a[0] >= 500)
 
@@ -112,7 +112,7 @@ def test_sigterm_checkpoints_and_exits_then_resumes(tmp_path):
         stderr=subprocess.DEVNULL,
         text=True,
     )
-    eval_csv = run_dir / "logs" / "scalars" / "counters" / "sac_updates.csv"  # past warm-up
+    eval_csv = run_dir / "logs" / "scalars" / "counters" / "agent_updates.csv"  # past warm-up
     deadline = time.time() + 240
     while not eval_csv.exists() and time.time() < deadline:
         time.sleep(0.2)
@@ -171,7 +171,7 @@ def test_issue19_item2_resume_extends_the_run_and_takes_logging_keys_leaving_no_
     out = train(f"resume={run_dir}", "total_steps=1500", "eval_interval=250", "logger.log_interval=500", cwd=cwd)
     assert "done: 1500 env steps" in out.stdout
     assert [s for s, _ in scalars(run_dir, "eval/true_return")] == [0, 500, 1000, 1250, 1500]
-    assert [s for s, _ in scalars(run_dir, "counters/sac_updates")][-2:] == [1000, 1500]
+    assert [s for s, _ in scalars(run_dir, "counters/agent_updates")][-2:] == [1000, 1500]
     saved = OmegaConf.load(run_dir / "config.yaml")  # the next resume goes on from the extended run
     assert (saved.total_steps, saved.eval_interval, saved.logger.log_interval) == (1500, 250, 500)
     assert list(cwd.iterdir()) == []  # no outputs/resumed/... directory
@@ -183,7 +183,7 @@ def test_issue19_item2_resume_extends_the_run_and_takes_logging_keys_leaving_no_
 REFUSED_ON_RESUME = [
     (["+env=walker2d"], "env.id (the run has 'Hopper-v5', the command line 'Walker2d-v5')"),
     (["reward.num_members=2"], "reward.num_members (the run has 4, the command line 2)"),
-    (["total_steps=2000", "sac.batch_size=64"], "sac.batch_size (the run has 100, the command line 64)"),
+    (["total_steps=2000", "agent.batch_size=64"], "agent.batch_size (the run has 100, the command line 64)"),
 ]
 
 
@@ -208,7 +208,7 @@ START_UP_ERRORS = [
     ({"seed": -1}, "seed=-1 is invalid; it must be an integer >= 0"),
     ({"sac": {"actor_lr": float("nan")}}, "SACConfig.actor_lr=nan is invalid; it must be a finite number"),
     ({"reward": {"lr": float("inf")}}, "RewardConfig.lr=inf is invalid; it must be a finite number"),
-    ({"td3": {"policy_noise": float("nan")}, "agent": "td3"}, "TD3Config.policy_noise=nan is invalid"),
+    ({"td3": {"policy_noise": float("nan")}, "agent": {"name": "td3"}}, "TD3Config.policy_noise=nan is invalid"),
     ({"warmup_steps": 1500}, "warmup_steps=1500 must be below total_steps=1500"),
     ({"reward": {"update_every": 2000}}, "reward.update_every=2000 must be below total_steps=1500"),
     ({"device": "tpu"}, "device='tpu'; expected cpu or cuda[:N]"),
@@ -254,7 +254,7 @@ CONFIG_ERRORS = [
     (["-m", "seed=0,1", "+experiment=smoke"], NO_ENV),
     (["+env=pong"], "env/pong"),
     (["+env=hopper", "total_steps=-5"], "total_steps=-5"),
-    (["+env=hopper", "sac.batch_size=0"], "batch_size=0"),
+    (["+env=hopper", "agent.batch_size=0"], "batch_size=0"),
     (["+env=hopper", "algo=ppo"], "algo"),
     (["+env=hopper", "total_steps=many"], "total_steps"),
 ]

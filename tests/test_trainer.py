@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from torchrl_sors.config import Algo, EnvConfig, LoggerConfig, RewardConfig, SACConfig, TrainConfig, apply_preset
+from torchrl_sors.config import AgentConfig, Algo, EnvConfig, LoggerConfig, RewardConfig, TrainConfig, apply_preset
 from torchrl_sors.trainer import NonFiniteError, Trainer
 from torchrl_sors.trainer.checkpoint import latest_checkpoint
 
@@ -11,6 +11,9 @@ from torchrl_sors.trainer.checkpoint import latest_checkpoint
 def tiny_config(**overrides):
     overrides.setdefault("env", EnvConfig(name="hopper", id="Hopper-v5", max_episode_steps=200))
     overrides.setdefault("num_threads", 1)  # Trainer sets the process's threads: keep conftest's 1
+    agent = overrides.pop("agent", None)  # an Agent (sac, td3) or a whole AgentConfig
+    if not isinstance(agent, AgentConfig):
+        agent = AgentConfig(name=agent, updates_per_round=2)
     cfg = TrainConfig(
         total_steps=1000,
         warmup_steps=500,
@@ -18,7 +21,7 @@ def tiny_config(**overrides):
         eval_episodes=1,
         checkpoint_interval=500,
         reward=RewardConfig(update_every=500, steps_per_update=3, num_pairs=4),
-        sac=SACConfig(updates_per_round=2),
+        agent=agent,
         logger=LoggerConfig(wandb="disabled", progress=False),
         **overrides,
     )
@@ -28,7 +31,7 @@ def tiny_config(**overrides):
 def test_non_finite_reward_stops_the_run_naming_quantity_and_step(tmp_path):
     trainer = Trainer(tiny_config(), tmp_path)
     with torch.no_grad():
-        trainer.reward.reward_net.head[0, 0] = float("nan")
+        trainer.reward.reward_network.head[0, 0] = float("nan")
     with pytest.raises(NonFiniteError, match=r"env step 500: .*non-finite"):
         trainer.train()
     assert latest_checkpoint(tmp_path / "checkpoints") is None  # nothing written after the failure
@@ -37,11 +40,11 @@ def test_non_finite_reward_stops_the_run_naming_quantity_and_step(tmp_path):
 @pytest.mark.parametrize("algo", [Algo.sac, Algo.sac_dense])
 def test_baselines_train_on_their_reward_without_a_reward_model(tmp_path, algo):
     trainer = Trainer(tiny_config(algo=algo), tmp_path)
-    assert not hasattr(trainer, "reward_net")
+    assert not hasattr(trainer, "reward_network")
     expected = {Algo.sac: ("next", "reward"), Algo.sac_dense: ("next", "dense_reward")}[algo]
     assert expected in trainer.agent.loss.in_keys
     trainer.train()
-    assert trainer.sac_updates == 2 * (1000 - 500) // 50 + 2  # a round every 50 steps from step 500
+    assert trainer.agent_updates == 2 * (1000 - 500) // 50 + 2  # a round every 50 steps from step 500
     assert trainer.reward_updates == 0
 
 
@@ -49,7 +52,7 @@ def test_sors_schedule_counts(tmp_path):
     trainer = Trainer(tiny_config(), tmp_path)
     trainer.train()
     assert trainer.reward_updates == 3 * 2  # at steps 500 and 1000
-    assert trainer.sac_updates == 2 * 11  # from the first reward update on
+    assert trainer.agent_updates == 2 * 11  # from the first reward update on
     assert trainer.env_steps == 1000
     stored = set(trainer.storage[:1].keys(True, True))
     assert {"observation", "action", ("next", "observation"), ("next", "terminated"), ("next", "reward")} <= stored
@@ -110,11 +113,11 @@ def test_concurrent_reward_rounds_keep_the_schedule_one_round_stale(tmp_path):
     learner = trainer.reward.learner
     # round 1 (step 500) is waited for, round 2 (step 1000) runs beside SAC and is still uncollected
     assert trainer.reward_updates == 3 and learner.pending
-    assert trainer.sac_updates == 2 * 11  # SAC starts at the first round, as in the plain schedule
-    assert trainer.reward.reward_net is not learner.trained_net
-    before = [p.clone() for p in trainer.reward.reward_net.parameters()]
+    assert trainer.agent_updates == 2 * 11  # SAC starts at the first round, as in the plain schedule
+    assert trainer.reward.reward_network is not learner.trained_network
+    before = [p.clone() for p in trainer.reward.reward_network.parameters()]
     assert learner.collect()["steps"] == 3
-    for p, q, b in zip(trainer.reward.reward_net.parameters(), learner.trained_net.parameters(), before):
+    for p, q, b in zip(trainer.reward.reward_network.parameters(), learner.trained_network.parameters(), before):
         assert torch.equal(p, q) and not torch.equal(p, b)
 
     cfg = tiny_config()
@@ -224,9 +227,9 @@ def test_sac_updates_read_the_reward_of_their_algo(tmp_path, algo, read, impl):
 
     others = {"learned_reward", "reward", "dense_reward"} - {read}
     trainer._agent_sample = poisoned(others)
-    before = trainer.sac_updates
+    before = trainer.agent_updates
     trainer.agent.update_round(trainer._agent_sample)  # finite: the poisoned keys are not read
-    assert trainer.sac_updates == before + cfg.sac.updates_per_round
+    assert trainer.agent_updates == before + cfg.agent.updates_per_round
     trainer._agent_sample = poisoned([read])
     with pytest.raises(FloatingPointError, match="non-finite SAC loss"):
         trainer.agent.update_round(trainer._agent_sample)
@@ -332,7 +335,7 @@ def test_sors_trains_and_resumes_on_cuda(tmp_path):
     cfg = tiny_config(device="cuda")
     trainer = Trainer(cfg, tmp_path)
     trainer.train()
-    assert trainer.reward_updates > 0 and trainer.sac_updates > 0
+    assert trainer.reward_updates > 0 and trainer.agent_updates > 0
     assert trainer.storage[:1]["observation"].device.type == "cuda"
     cfg = tiny_config(device="cuda")
     cfg.total_steps = 1500

@@ -83,7 +83,9 @@ def test_trainer_stores_truncated_episodes_as_complete_unterminated_and_fully_pa
     assert loss.tensor_keys.terminated == loss.value_estimator.tensor_keys.terminated == "terminated"
     batch = steps[cut.nonzero().squeeze(-1)]
     with torch.no_grad():
-        batch["next", "learned_reward"] = trainer.reward.reward_net.reward(trainer.reward.reward_net.inputs(batch))
+        batch["next", "learned_reward"] = trainer.reward.reward_network.reward(
+            trainer.reward.reward_network.inputs(batch)
+        )
     for compute in (trainer.agent.update_loss, trainer.agent.loss):  # FusedSACLoss, TorchRL's SACLoss
 
         def q_loss(data, compute=compute):

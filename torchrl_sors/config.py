@@ -18,7 +18,8 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 from torchrl_sors.modules.onednn_kernel import native_bf16_matmul, onednn_available
 from torchrl_sors.objectives.preference_loss import KERNELS
 
-__all__ = ["Algo", "Agent", "RewardSource", "TD3Config", "run_label", "Preset", "EnvConfig", "SACConfig"]
+__all__ = ["Algo", "Agent", "AgentConfig", "RewardSource", "TD3Config", "run_label", "Preset", "EnvConfig"]
+__all__ += ["SACConfig"]
 __all__ += ["RewardConfig", "LoggerConfig", "TrainConfig", "apply_preset", "check_device_available"]
 
 
@@ -85,16 +86,34 @@ class EnvConfig:
 
 
 @dataclass
-class SACConfig:
-    hidden_sizes: list[int] | None = None  # None: from the preset (released 2x256, paper 3x256)
-    batch_size: int = 100
+class AgentConfig:
+    """The learner and the update schedule that SAC and TD3 share (``agent=sac|td3`` picks conf/agent/NAME.yaml)."""
+
+    name: Agent | None = None  # sac | td3; None: from algo (sac)
+    batch_size: int = 100  # transitions per update
     update_every: int = 50  # env steps between update rounds
     updates_per_round: int = 50
+    gamma: float = 0.99
+    polyak: float = 0.995
+
+    def __post_init__(self):
+        _finite(self)
+        self.name = None if self.name is None else Agent(self.name)
+        _positive(self, "batch_size", "update_every", "updates_per_round")
+        if not 0 < self.gamma <= 1 or not 0 <= self.polyak < 1:
+            raise ValueError(
+                f"config: agent.gamma={self.gamma} must be in (0, 1], agent.polyak={self.polyak} in [0, 1)."
+            )
+
+
+@dataclass
+class SACConfig:
+    """SAC's own settings (Haarnoja et al., 2018); the schedule, batch size, gamma and polyak are ``agent.*``'s."""
+
+    hidden_sizes: list[int] | None = None  # None: from the preset (released 2x256, paper 3x256)
     actor_lr: float = 3e-4
     qvalue_lr: float | None = None  # None: from the preset (released 1e-3, paper 3e-4)
     alpha_lr: float = 3e-4
-    gamma: float = 0.99
-    polyak: float = 0.995
     alpha_init: float = 0.2
     # compiled: the whole update (losses, gradients, Adam, Polyak) as one torch.compile'd program, a
     # round's batches drawn at once; torchrl: SACLoss itself, eager (machines without a C++ compiler,
@@ -105,15 +124,12 @@ class SACConfig:
         _finite(self)
         if self.impl not in ("compiled", "torchrl"):
             raise ValueError(f"config: sac.impl={self.impl!r}; expected compiled or torchrl.")
-        _positive(self, "batch_size", "update_every", "updates_per_round", "actor_lr", "qvalue_lr", "alpha_lr")
-        _positive(self, "alpha_init")
-        if not 0 < self.gamma <= 1 or not 0 <= self.polyak < 1:
-            raise ValueError(f"config: sac.gamma={self.gamma} must be in (0, 1], sac.polyak={self.polyak} in [0, 1).")
+        _positive(self, "actor_lr", "qvalue_lr", "alpha_lr", "alpha_init")
 
 
 @dataclass
 class TD3Config:
-    """TD3's own settings (Fujimoto et al., 2018); the schedule, batch size, gamma and polyak are ``sac.*``'s."""
+    """TD3's own settings (Fujimoto et al., 2018); the schedule, batch size, gamma and polyak are ``agent.*``'s."""
 
     hidden_sizes: list[int] = field(default_factory=lambda: [256, 256])
     actor_lr: float = 1e-3
@@ -143,14 +159,16 @@ class RewardConfig:
     per_member_pairs: bool | None = None  # None: from the preset (released: yes, paper: shared)
     lr: float = 1e-3
     weight_decay: float = 1e-5
-    discount: float | None = None  # of the predicted return; None: from the preset (released 1, paper sac.gamma)
+    discount: float | None = None  # of the predicted return; None: from the preset (released 1, paper agent.gamma)
     kendall_episodes: int = 50  # recent episodes of the Kendall-tau diagnostic
     precision: str = "fp32"  # fp32 | bf16 | auto (input precision of the reward net's products; auto: bf16 on
     # CPUs with bf16 matrix units, fp32 elsewhere and off the CPU; resolved when the run starts)
     kernel: str = "auto"  # auto | onednn | autograd (how the reward SGD step runs; see PreferenceLoss)
+    # each episode's return from K random steps of it, scaled by T/K (None: the paper's whole-episode sums)
+    steps_per_episode: int | None = None
     concurrent: bool = False  # reward rounds on a background thread, SAC one round staler (2-core CPUs)
     # reward=rrd: episodes per least-squares batch, steps drawn from each (|I|), net size; one round
-    # of sac.updates_per_round steps of rrd_lr before each agent round
+    # of agent.updates_per_round steps of rrd_lr before each agent round
     rrd_episodes: int = 4
     rrd_subset_size: int = 64
     rrd_hidden_sizes: list[int] = field(default_factory=lambda: [256, 256])
@@ -166,6 +184,7 @@ class RewardConfig:
             raise ValueError(f"config: reward.precision={self.precision!r}; expected fp32, bf16 or auto.")
         self.arch = None if self.arch is None else Preset(self.arch)
         _positive(self, "num_members", "update_every", "steps_per_update", "num_pairs", "lr", "kendall_episodes")
+        _positive(self, "steps_per_episode")
         _positive(self, "weight_decay", allow_zero=True)
         if self.kernel not in KERNELS:
             raise ValueError(f"config: reward.kernel={self.kernel!r}; expected one of {', '.join(KERNELS)}.")
@@ -224,9 +243,8 @@ class LoggerConfig:
 class TrainConfig:
     env: EnvConfig = MISSING  # chosen with +env=NAME
     # the paper's shorthand for reward.source + agent (sors: sors+sac, sac: delayed+sac, sac_dense:
-    # dense+sac); None: from reward.source and agent (default sors + sac)
+    # dense+sac); None: from reward.source and agent.name (default sors + sac)
     algo: Algo | None = None
-    agent: Agent | None = None  # sac | td3; None: from algo (sac)
     preset: Preset = Preset.released
     seed: int = 0
     total_steps: int = 1_000_000
@@ -242,6 +260,7 @@ class TrainConfig:
     # for bit, ~3x cheaper per step; one CPU env only), torchrl (Collector), auto (lean where it can)
     collection: str = "auto"
     resume: str | None = None  # a run directory to continue
+    agent: AgentConfig = field(default_factory=AgentConfig)  # agent=sac|td3 and the shared schedule
     sac: SACConfig = field(default_factory=SACConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     td3: TD3Config = field(default_factory=TD3Config)
@@ -250,7 +269,6 @@ class TrainConfig:
     def __post_init__(self):
         self.preset = Preset(self.preset)
         self.algo = None if self.algo is None else Algo(self.algo)
-        self.agent = None if self.agent is None else Agent(self.agent)
         _resolve_algo(self)
         _positive(self, "total_steps", "eval_interval", "eval_episodes", "checkpoint_interval")
         if self.num_threads is not None:
@@ -279,9 +297,9 @@ class TrainConfig:
                 f"config: collection=lean steps one env on the CPU (device={self.device!r}, "
                 f"env.num_envs={getattr(self.env, 'num_envs', 1)}); use collection=auto or torchrl."
             )
-        if self.env is not MISSING and self.sac.update_every % self.env.num_envs:
+        if self.env is not MISSING and self.agent.update_every % self.env.num_envs:
             raise ValueError(
-                f"config: sac.update_every={self.sac.update_every} must be a multiple of "
+                f"config: agent.update_every={self.agent.update_every} must be a multiple of "
                 f"env.num_envs={self.env.num_envs}."
             )
 
@@ -305,22 +323,23 @@ def check_device_available(device: str) -> None:
 
 
 def _resolve_algo(cfg: TrainConfig) -> None:
-    """Fills ``reward.source`` and ``agent`` from ``algo`` (or ``algo`` from them, where a shorthand
+    """Fills ``reward.source`` and ``agent.name`` from ``algo`` (or ``algo`` from them, where a shorthand
     names the pair); refuses an ``algo`` that contradicts an explicit ``reward=`` or ``agent=``."""
     if cfg.algo is not None:
         source, agent = ALGOS[cfg.algo.value]
-        if cfg.reward.source not in (None, source) or cfg.agent not in (None, agent):
+        if cfg.reward.source not in (None, source) or cfg.agent.name not in (None, agent):
             raise ValueError(
                 f"config: algo={cfg.algo.value} means reward={source.value} agent={agent.value}, but "
-                f"reward={getattr(cfg.reward.source, 'value', None)} agent={getattr(cfg.agent, 'value', None)} "
+                f"reward={getattr(cfg.reward.source, 'value', None)} agent={getattr(cfg.agent.name, 'value', None)} "
                 "were given; drop algo= to choose reward= and agent= freely."
             )
-        cfg.reward.source, cfg.agent = source, agent
+        cfg.reward.source, cfg.agent.name = source, agent
         return
     cfg.reward.source = cfg.reward.source or RewardSource.sors
-    cfg.agent = cfg.agent or Agent.sac
+    cfg.agent.name = cfg.agent.name or Agent.sac
+    pair = (cfg.reward.source, cfg.agent.name)
     names = {pair: name for name, pair in ALGOS.items()}
-    cfg.algo = Algo(names[(cfg.reward.source, cfg.agent)]) if (cfg.reward.source, cfg.agent) in names else None
+    cfg.algo = Algo(names[pair]) if pair in names else None
 
 
 def _select(cfg, dotted: str):
@@ -333,8 +352,14 @@ def _select(cfg, dotted: str):
 
 
 def run_label(cfg) -> str:
-    """``sors``, ``sac``, ``sac_dense`` (the shorthand where one names the pair) or ``SOURCE_AGENT``."""
+    """``sors``, ``sac``, ``sac_dense`` (the shorthand where one names the pair) or ``SOURCE_AGENT``.
+
+    Reads this version's configs and the saved ``config.yaml`` of earlier ones (``agent: td3``)."""
     algo, source, agent = (_select(cfg, key) for key in ("algo", "reward.source", "agent"))
+    if isinstance(agent, AgentConfig):
+        agent = agent.name
+    elif isinstance(agent, (DictConfig, dict)):  # a section (agent.name); earlier configs: a plain name
+        agent = agent.get("name")
     if algo is None and source is None and agent is None:
         return "sors"
     if algo is not None and (source is None or agent is None):
@@ -356,9 +381,14 @@ def apply_preset(cfg: TrainConfig) -> TrainConfig:
     if cfg.reward.per_member_pairs is None:
         cfg.reward.per_member_pairs = released
     if cfg.reward.discount is None:
-        cfg.reward.discount = 1.0 if released else cfg.sac.gamma
+        cfg.reward.discount = 1.0 if released else cfg.agent.gamma
+    if cfg.reward.steps_per_episode is not None and cfg.reward.discount != 1.0:
+        raise ValueError(
+            f"config: reward.steps_per_episode={cfg.reward.steps_per_episode} estimates undiscounted "
+            f"returns, but reward.discount={cfg.reward.discount} (preset={cfg.preset.value}); set reward.discount=1."
+        )
     if cfg.warmup_policy is None:  # TD3's own recipe starts from uniform random actions, under both presets
-        cfg.warmup_policy = "policy" if released and cfg.agent != Agent.td3 else "random"
+        cfg.warmup_policy = "policy" if released and cfg.agent.name != Agent.td3 else "random"
     if cfg.buffer_size is None:
         cfg.buffer_size = cfg.total_steps
     if cfg.reward.precision == "auto":  # recorded resolved in the run's config.yaml

@@ -5,18 +5,19 @@ Usage::
     python -m torchrl_sors.plot RUN_DIR_OR_PARENT... [--out sors_figure.png] [--table sors_figure.md]
                                 [--ema 0.9] [--steps 25000,50000,75000,100000] [--paper] [--details]
 
-Every directory below the given paths that holds ``config.yaml`` (with ``env.name``, ``algo`` and ``seed``) and
+Every directory below the given paths that holds ``config.yaml`` (with ``env.name`` and ``seed``) and
 ``logs/scalars/eval/true_return.csv`` (``step,value`` lines, no header) is one run. A duplicated step keeps its
-last value. The figure has one panel per env and one line per algo: the mean over seeds with a +- std band
-(population std, ``ddof=0``). Curves are drawn only at the steps evaluated by *every* seed of an (env, algo)
-group (the intersection of their steps), so a group stops at its shortest seed. ``--ema ALPHA`` smooths each
-seed's curve first (``s_0 = x_0``, ``s_t = ALPHA * s_{t-1} + (1 - ALPHA) * x_t``). The markdown table (also
-printed) gives the unsmoothed mean +- std (n seeds) at each ``--steps`` value, using each seed's last evaluation
-at or before that step ("n/a" if some seed has none); by default, at each group's last shared step. ``--paper``
-adds a second table: SORS and SAC (delayed, dense) beside the paper's values, with the ratio SORS / SAC-delayed.
-``--details`` adds each seed's value at ``--steps`` and, per run that learned a reward (SORS or RRD), its diagnostics
-over the run (pair accuracy, SORS only; Kendall tau; the learned reward's scale) and its wall time, read from the
-same ``logs/scalars``.
+last value. A run's method is its :func:`~torchrl_sors.config.run_label` (``sors``, ``sac``, ``sac_dense``, or
+``SOURCE_AGENT`` such as ``rrd_sac``). The figure has one panel per env and one line per method: the mean over
+seeds with a +- std band (population std, ``ddof=0``). Curves are drawn only at the steps evaluated by *every* seed
+of an (env, method) group (the intersection of their steps), so a group stops at its shortest seed. ``--ema ALPHA``
+smooths each seed's curve first (``s_0 = x_0``, ``s_t = ALPHA * s_{t-1} + (1 - ALPHA) * x_t``). The markdown table
+(also printed) gives the unsmoothed mean +- std (n seeds) at each ``--steps`` value, using each seed's last
+evaluation at or before that step ("n/a" if some seed has none); by default, at each group's last shared step.
+``--paper`` adds a second table: SORS and SAC (delayed, dense) beside the paper's values, with the ratio SORS /
+SAC-delayed. ``--details`` adds each seed's value at ``--steps`` and, per run that learned a reward (SORS or RRD),
+its diagnostics over the run (pair accuracy, SORS only; Kendall tau; the learned reward's scale) and its wall time,
+read from the same ``logs/scalars``.
 """
 
 from __future__ import annotations
@@ -62,7 +63,7 @@ class Run:
     """One training run: its evaluation curve (true return against env steps) and where it came from."""
 
     env: str
-    algo: str
+    method: str
     seed: int
     steps: np.ndarray
     returns: np.ndarray
@@ -92,12 +93,12 @@ def load_runs(paths) -> list[Run]:
         meta = {key: OmegaConf.select(cfg, key) for key in ("env.name", "seed")}
         if None in meta.values():
             raise ValueError(f"{d / 'config.yaml'} lacks one of env.name, seed: {meta}")
-        meta["algo"] = run_label(cfg)  # the shorthand (sors, sac, sac_dense) or SOURCE_AGENT
+        meta["method"] = run_label(cfg)  # the shorthand (sors, sac, sac_dense) or SOURCE_AGENT
         steps, returns = _read_csv(d / CSV)
         if len(steps) == 0:
             warnings.warn(f"skipping {d}: no evaluations in {CSV} yet", stacklevel=2)
             continue
-        runs.append(Run(str(meta["env.name"]), str(meta["algo"]), int(meta["seed"]), steps, returns, d))
+        runs.append(Run(str(meta["env.name"]), str(meta["method"]), int(meta["seed"]), steps, returns, d))
     return runs
 
 
@@ -109,19 +110,19 @@ def _ema(x: np.ndarray, alpha: float) -> np.ndarray:
 
 
 def _order(key):
-    env, algo = key
-    return env, list(LABELS).index(algo) if algo in LABELS else len(LABELS), algo
+    env, method = key
+    return env, list(LABELS).index(method) if method in LABELS else len(LABELS), method
 
 
 def _groups(runs) -> dict:
     groups = defaultdict(list)
     for run in runs:
-        groups[run.env, run.algo].append(run)
+        groups[run.env, run.method].append(run)
     return {key: groups[key] for key in sorted(groups, key=_order)}
 
 
 def aggregate(runs, ema: float = 0.0) -> dict:
-    """Maps (env, algo) to (steps, mean, std, n seeds) over the steps that all of the group's seeds evaluated."""
+    """Maps (env, method) to (steps, mean, std, n seeds) over the steps that all of the group's seeds evaluated."""
     result = {}
     for key, group in _groups(runs).items():
         shared = reduce(np.intersect1d, [r.steps for r in group])
@@ -131,24 +132,24 @@ def aggregate(runs, ema: float = 0.0) -> dict:
 
 
 def table(runs, steps=None) -> str:
-    """Markdown table of the true return, mean +- std (n seeds), per (env, algo) at ``steps``.
+    """Markdown table of the true return, mean +- std (n seeds), per (env, method) at ``steps``.
 
     Each seed contributes its last evaluation at or before a step; a cell is "n/a" if some seed has none.
     With ``steps=None``, there is one column: each group's last shared step (see :func:`aggregate`).
     """
     agg = aggregate(runs)
     header = [str(s) for s in steps] if steps else ["last shared step"]
-    lines = ["| env | algo | " + " | ".join(header) + " |", "|---|---|" + "---|" * len(header)]
-    for (env, algo), group in _groups(runs).items():
+    lines = ["| env | method | " + " | ".join(header) + " |", "|---|---|" + "---|" * len(header)]
+    for (env, method), group in _groups(runs).items():
         cells = []
-        shared = agg[env, algo][0]
+        shared = agg[env, method][0]
         for step in steps or [shared[-1] if len(shared) else None]:  # None: the seeds share no step
             vals = None if step is None else _values_at(group, step)
             if vals is None:
                 cells.append("n/a")
                 continue
             cells.append(f"{vals.mean():.1f} ± {vals.std():.1f} (n={len(vals)})" + ("" if steps else f" @ {step}"))
-        lines.append(f"| {env} | {LABELS.get(algo, algo)} | " + " | ".join(cells) + " |")
+        lines.append(f"| {env} | {LABELS.get(method, method)} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -170,7 +171,7 @@ def comparison(runs, steps) -> str:
     the last of ``steps``. Cells as in :func:`table`; a ratio is "n/a" where a mean is missing or
     not positive."""
     groups = _groups(runs)
-    envs = sorted({env for env, algo in groups if algo in ("sors", "sac", "sac_dense")})
+    envs = sorted({env for env, method in groups if method in ("sors", "sac", "sac_dense")})
     paper_steps = sorted({s for (env, _), v in PAPER.items() if env in envs for s in v if s <= max(steps)})
     header = [str(s) for s in steps] + [f"paper {s // 1000}k" for s in paper_steps]
     lines = ["| env | line | " + " | ".join(header) + " |", "|---|---|" + "---|" * len(header)]
@@ -180,18 +181,18 @@ def comparison(runs, steps) -> str:
 
     for env in envs:
         means = {}
-        for algo in ("sors", "sac", "sac_dense"):
-            group = groups.get((env, algo))
+        for method in ("sors", "sac", "sac_dense"):
+            group = groups.get((env, method))
             if group is None:
                 continue
             cells = []
             for step in steps:
                 vals = _values_at(group, step)
-                means[algo, step] = None if vals is None else vals.mean()
+                means[method, step] = None if vals is None else vals.mean()
                 cells.append("n/a" if vals is None else f"{vals.mean():.1f} ± {vals.std():.1f} (n={len(vals)})")
-            paper = PAPER.get((env, algo), {})
+            paper = PAPER.get((env, method), {})
             cells += [f"{paper[s]:g}" if s in paper else "n/a" for s in paper_steps]
-            lines.append(f"| {env} | {LABELS[algo]} | " + " | ".join(cells) + " |")
+            lines.append(f"| {env} | {LABELS[method]} | " + " | ".join(cells) + " |")
         if ("sors", steps[0]) in means and ("sac", steps[0]) in means:
             cells = [ratio(means["sors", s], means["sac", s]) for s in steps]
             cells += [
@@ -203,16 +204,16 @@ def comparison(runs, steps) -> str:
 
 def per_seed(runs, steps) -> str:
     """Markdown table of every seed's true return (its last evaluation at or before each of ``steps``,
-    "n/a" if none), per (env, algo), seeds in ascending order: ``a / b / c``."""
-    lines = ["| env | algo | seeds | " + " | ".join(map(str, steps)) + " |", "|---|---|---|" + "---|" * len(steps)]
-    for (env, algo), group in _groups(runs).items():
+    "n/a" if none), per (env, method), seeds in ascending order: ``a / b / c``."""
+    lines = ["| env | method | seeds | " + " | ".join(map(str, steps)) + " |", "|---|---|---|" + "---|" * len(steps)]
+    for (env, method), group in _groups(runs).items():
         group = sorted(group, key=lambda r: r.seed)
         cells = []
         for step in steps:
             idx = [_index_at(r, step) for r in group]
             cells.append(" / ".join("n/a" if i < 0 else f"{r.returns[i]:.0f}" for r, i in zip(group, idx)))
         seeds = " / ".join(str(r.seed) for r in group)
-        lines.append(f"| {env} | {LABELS.get(algo, algo)} | {seeds} | " + " | ".join(cells) + " |")
+        lines.append(f"| {env} | {LABELS.get(method, method)} | {seeds} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -230,11 +231,11 @@ def diagnostics(runs) -> str:
     quantity: runs without a learned reward (SAC, IRCR) have none, RRD runs have no pair accuracy
     (RRD learns from single episodes, not pairs) but do log Kendall tau and the learned scale."""
     lines = [
-        "| env | algo | seed | wall (min) | pair accuracy, mean (min) | Kendall tau, median (min) "
+        "| env | method | seed | wall (min) | pair accuracy, mean (min) | Kendall tau, median (min) "
         "| learned reward mean / std, last |",
         "|---|---|---|---|---|---|---|",
     ]
-    for (env, algo), group in _groups(runs).items():
+    for (env, method), group in _groups(runs).items():
         for run in sorted(group, key=lambda r: r.seed):
             wall, acc, tau, mean, std = (
                 _scalar(run, name)
@@ -252,12 +253,12 @@ def diagnostics(runs) -> str:
                 f"{np.median(tau):.3f} ({tau.min():.3f})" if len(tau) else "-",
                 f"{mean[-1]:.3f} / {std[-1]:.3f}" if len(mean) and len(std) else "-",
             ]
-            lines.append(f"| {env} | {LABELS.get(algo, algo)} | {run.seed} | " + " | ".join(cells) + " |")
+            lines.append(f"| {env} | {LABELS.get(method, method)} | {run.seed} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
 def plot(runs, out, *, ema: float = 0.0) -> Path:
-    """Draws one panel per env (mean +- std over seeds per algo) and saves it to ``out`` with the Agg backend."""
+    """Draws one panel per env (mean +- std over seeds per method) and saves it to ``out`` with the Agg backend."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -267,10 +268,10 @@ def plot(runs, out, *, ema: float = 0.0) -> Path:
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, len(envs), squeeze=False)[0]
     handles = {}
-    for (env, algo), (steps, mean, std, _n) in agg.items():
+    for (env, method), (steps, mean, std, _n) in agg.items():
         ax = axes[envs.index(env)]
-        label = LABELS.get(algo, algo)
-        (line,) = ax.plot(steps, mean, color=COLORS.get(algo), marker="o" if len(steps) == 1 else None)
+        label = LABELS.get(method, method)
+        (line,) = ax.plot(steps, mean, color=COLORS.get(method), marker="o" if len(steps) == 1 else None)
         ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2, linewidth=0)
         handles.setdefault(label, line)
     for env, ax in zip(envs, axes):

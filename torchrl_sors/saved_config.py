@@ -6,7 +6,10 @@ from omegaconf import DictConfig, OmegaConf
 
 from torchrl_sors.config import TrainConfig
 
-__all__ = ["REMOVED", "load_saved"]
+__all__ = ["MOVED", "REMOVED", "load_saved"]
+
+#: Keys since renamed: a saved run config that names the old key loads with the new one.
+MOVED = {f"sac.{k}": f"agent.{k}" for k in ("batch_size", "update_every", "updates_per_round", "gamma", "polyak")}
 
 
 #: Options since removed, each with the one path that remains: a saved run config that names them
@@ -25,9 +28,18 @@ def load_saved(path) -> tuple[DictConfig, list[str]]:
     """A run's saved ``config.yaml`` merged into the schema, and a note per removed option it set.
 
     Removed options are dropped; ``sac.impl=fused`` becomes ``compiled`` (the same losses, to float
-    summation order) and ``reward.kernel=chunked`` becomes ``auto``."""
+    summation order) and ``reward.kernel=chunked`` becomes ``auto``. Renamed keys (``MOVED``; the
+    agent's name, once ``agent: sac``, is ``agent.name``) load under their new names."""
     saved = OmegaConf.load(path)
     notes = []
+    if "agent" in saved and not OmegaConf.is_dict(saved.agent):  # agent: sac (a plain name until 0.2)
+        name = saved.pop("agent")
+        saved.agent = {"name": name}
+    for old, new in MOVED.items():
+        parent, _, name = old.rpartition(".")
+        node = OmegaConf.select(saved, parent)
+        if node is not None and name in node:
+            OmegaConf.update(saved, new, node.pop(name), merge=True)
     for key, what in REMOVED.items():
         parent, _, name = key.rpartition(".")
         node = OmegaConf.select(saved, parent) if parent else saved

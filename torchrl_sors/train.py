@@ -237,7 +237,7 @@ def main(cfg: DictConfig) -> None:
         print(f"stopped by signal {trainer.stop_signal} at env step {trainer.env_steps}; resume with resume={run_dir}")
         sys.exit(128 + trainer.stop_signal)
     print(
-        f"done: {trainer.env_steps} env steps, {trainer.sac_updates} SAC updates, "
+        f"done: {trainer.env_steps} env steps, {trainer.agent_updates} agent updates, "
         f"{trainer.reward_updates} reward updates; run dir {run_dir}"
     )
     return metrics.get("eval/true_return")

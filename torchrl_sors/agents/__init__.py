@@ -10,12 +10,12 @@ __all__ = ["Agent", "SACAgent", "TD3Agent", "TanhNormalSampler", "make_agent", "
 
 
 def make_agent(cfg, env, *, reward_key: str) -> Agent:
-    """The agent ``cfg.agent`` names (``sac`` or ``td3``) for ``env``, reading ``("next", reward_key)``.
+    """The agent ``cfg.agent.name`` names (``sac`` or ``td3``) for ``env``, reading ``("next", reward_key)``.
 
-    ``cfg`` is the run's :class:`~torchrl_sors.config.TrainConfig`: ``sac.*`` holds the schedule
-    both agents share, ``td3.*`` TD3's own settings."""
+    ``cfg`` is the run's :class:`~torchrl_sors.config.TrainConfig`: ``agent.*`` holds the schedule
+    both agents share, ``sac.*`` and ``td3.*`` each agent's own settings."""
     from torchrl_sors.config import Agent as Choice
 
-    if cfg.agent == Choice.td3:
-        return TD3Agent(env, cfg.td3, cfg.sac, reward_key=reward_key, device=cfg.device)
-    return SACAgent(env, cfg.sac, reward_key=reward_key, device=cfg.device)
+    if cfg.agent.name == Choice.td3:
+        return TD3Agent(env, cfg.td3, cfg.agent, reward_key=reward_key, device=cfg.device)
+    return SACAgent(env, cfg.sac, cfg.agent, reward_key=reward_key, device=cfg.device)

@@ -28,7 +28,7 @@ class Agent:
     """The learner of a run: :class:`~torchrl_sors.agents.SACAgent` or :class:`~torchrl_sors.agents.TD3Agent`.
 
     Attributes: ``actor`` (deterministic policy, for evaluation), ``collect_policy`` (the
-    exploring policy that collects), ``updates`` (updates so far; checkpointed as ``sac_updates``).
+    exploring policy that collects), ``updates`` (updates so far; checkpointed as ``agent_updates``).
     """
 
     actor: torch.nn.Module

@@ -54,7 +54,7 @@ class CompiledSACUpdate:
         >>> env = TransformedEnv(GymEnv("Hopper-v5"), DoubleToFloat())
         >>> cfg = SACConfig(hidden_sizes=[32, 32], qvalue_lr=1e-3)
         >>> actor, loss, fused, optim, soft_update = make_sac(env, cfg, reward_key="reward")
-        >>> update = CompiledSACUpdate(fused, optim, polyak=cfg.polyak, compile=False)
+        >>> update = CompiledSACUpdate(fused, optim, polyak=0.995, compile=False)
         >>> obs, action = torch.randn(100, 11), torch.rand(100, 3) * 2 - 1
         >>> metrics = update(obs, action, torch.randn(100, 11), torch.randn(100), torch.ones(100))
         >>> metrics.shape, len(METRICS)   # loss_actor, loss_qvalue, loss_alpha, alpha, entropy

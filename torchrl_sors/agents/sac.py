@@ -16,7 +16,7 @@ from torchrl.objectives import SACLoss, SoftUpdate
 from torchrl_sors.agents.base import Agent, Sample, check_finite
 from torchrl_sors.agents.compiled_sac import METRICS, CompiledSACUpdate
 from torchrl_sors.agents.sac_losses import FusedSACLoss
-from torchrl_sors.config import SACConfig
+from torchrl_sors.config import AgentConfig, SACConfig
 
 __all__ = ["SACAgent", "make_sac", "TanhNormalSampler"]
 
@@ -65,10 +65,13 @@ class TanhNormalSampler(TensorDictModuleBase):
         return tensordict
 
 
-def make_sac(env: EnvBase, cfg: SACConfig, *, reward_key: str, device: str = "cpu"):
+def make_sac(
+    env: EnvBase, cfg: SACConfig, schedule: AgentConfig | None = None, *, reward_key: str, device: str = "cpu"
+):
     """SAC for ``env``'s specs: 2 Q-nets, auto-tuned entropy (target -|A|), Adam, Polyak targets.
 
-    Returns ``(actor, loss, update_loss, optimizer, target_updater)``. ``loss`` is TorchRL's
+    ``cfg`` holds SAC's own settings, ``schedule`` (default ``AgentConfig()``) its ``gamma`` and
+    ``polyak``. Returns ``(actor, loss, update_loss, optimizer, target_updater)``. ``loss`` is TorchRL's
     ``SACLoss`` reading its reward from ``("next", reward_key)``; ``update_loss`` computes the losses
     for the updates: ``loss`` itself (``cfg.impl="torchrl"``) or, for the compiled update
     (``"compiled"``), a :class:`FusedSACLoss` on its parameters (the same losses as pure tensor
@@ -100,13 +103,16 @@ def make_sac(env: EnvBase, cfg: SACConfig, *, reward_key: str, device: str = "cp
         actor, qvalue, num_qvalue_nets=2, alpha_init=cfg.alpha_init, action_spec=action_spec, loss_function="l2"
     )
     loss.set_keys(reward=reward_key)
-    loss.make_value_estimator(gamma=cfg.gamma)
+    schedule = schedule or AgentConfig()
+    loss.make_value_estimator(gamma=schedule.gamma)
     # The updater is associated with the loss before anything reads its target parameters (as
     # FusedSACLoss does below): TorchRL warns "No target network updater" on a read before that.
-    target_updater = SoftUpdate(loss, eps=cfg.polyak)
+    target_updater = SoftUpdate(loss, eps=schedule.polyak)
     update_loss = loss
     if cfg.impl == "compiled":  # SACAgent wraps it in a CompiledSACUpdate
-        update_loss = FusedSACLoss(loss, actor_net, reward_key=reward_key, gamma=cfg.gamma, action_spec=action_spec)
+        update_loss = FusedSACLoss(
+            loss, actor_net, reward_key=reward_key, gamma=schedule.gamma, action_spec=action_spec
+        )
     optimizer = torch.optim.Adam(
         [
             {"params": list(loss.actor_network_params.flatten_keys().values()), "lr": cfg.actor_lr},
@@ -121,36 +127,44 @@ def make_sac(env: EnvBase, cfg: SACConfig, *, reward_key: str, device: str = "cp
 class SACAgent(Agent):
     """SAC (TorchRL's ``SACLoss`` and ``SoftUpdate``, from :func:`make_sac`) as the trainer's agent.
 
-    One :meth:`update_round` is ``sac.updates_per_round`` updates. With ``sac.impl="compiled"``
-    (the default) each update is one compiled program
+    One :meth:`update_round` is ``agent.updates_per_round`` updates of ``agent.batch_size``
+    transitions. With ``sac.impl="compiled"`` (the default) each update is one compiled program
     (:class:`~torchrl_sors.agents.compiled_sac.CompiledSACUpdate`) and the round's batches come
     from one draw of ``rounds * batch_size`` transitions (the same uniform sampling with
     replacement as ``rounds`` draws, one gather instead of ``rounds``); otherwise the eager losses
     (``sac.impl="torchrl"``: ``SACLoss`` itself). ``SACLoss`` owns every parameter either way.
 
     Examples:
-        >>> from torchrl_sors.config import EnvConfig, SACConfig
+        >>> from torchrl_sors.config import AgentConfig, EnvConfig, SACConfig
         >>> from torchrl_sors.envs import make_env
         >>> env = make_env(EnvConfig(name="hopper", id="Hopper-v5"), seed=0)
-        >>> agent = SACAgent(env, SACConfig(hidden_sizes=[32, 32], qvalue_lr=1e-3, impl="torchrl",
-        ...                  updates_per_round=2), reward_key="reward")
+        >>> agent = SACAgent(env, SACConfig(hidden_sizes=[32, 32], qvalue_lr=1e-3, impl="torchrl"),
+        ...                  AgentConfig(updates_per_round=2), reward_key="reward")
         >>> batch = env.rollout(8, agent.collect_policy).reshape(-1)
         >>> metrics = agent.update_round(lambda n: batch[torch.randint(8, (n,))])
         >>> agent.updates, sorted(metrics)[:2]
         (2, ['sac/alpha', 'sac/entropy'])
     """
 
-    def __init__(self, env: EnvBase, cfg: SACConfig, *, reward_key: str, device: str = "cpu"):
-        self.cfg = cfg
+    def __init__(
+        self,
+        env: EnvBase,
+        cfg: SACConfig,
+        schedule: AgentConfig | None = None,
+        *,
+        reward_key: str,
+        device: str = "cpu",
+    ):
+        self.cfg, self.schedule = cfg, schedule or AgentConfig()
         self.actor, self.loss, self.update_loss, self.optim, self.target_update = make_sac(
-            env, cfg, reward_key=reward_key, device=device
+            env, cfg, self.schedule, reward_key=reward_key, device=device
         )
         # Collection writes the actor's actions without building its TanhNormal (the same numbers).
         spec = env.action_spec_unbatched.to(device)
         self.collect_policy = TanhNormalSampler(self.actor.module[0].module, spec.space.low, spec.space.high)
         self.step = None  # sac.impl=compiled: one program per update
         if cfg.impl == "compiled":
-            self.step = CompiledSACUpdate(self.update_loss, self.optim, polyak=cfg.polyak)
+            self.step = CompiledSACUpdate(self.update_loss, self.optim, polyak=self.schedule.polyak)
         self.updates = 0
         self._session_first = 0  # this session's first update compiles: timed apart as "compile"
 
@@ -168,8 +182,8 @@ class SACAgent(Agent):
         return {f"sac/{k}": v for k, v in zip(METRICS, mean.tolist())}
 
     def _compiled_round(self, sample: Sample) -> torch.Tensor:
-        rounds, size = self.cfg.updates_per_round, self.cfg.batch_size
-        with timeit("sac_sample"):
+        rounds, size = self.schedule.updates_per_round, self.schedule.batch_size
+        with timeit("agent_sample"):
             batches = self.update_loss.batch_tensors(sample(rounds * size).reshape(rounds, size))
         totals = torch.zeros(len(METRICS))
         for i in range(rounds):
@@ -184,9 +198,9 @@ class SACAgent(Agent):
 
     def _eager_round(self, sample: Sample) -> torch.Tensor:
         totals = torch.zeros(len(METRICS))
-        for _ in range(self.cfg.updates_per_round):
-            with timeit("sac_sample"):
-                batch = sample(self.cfg.batch_size)
+        for _ in range(self.schedule.updates_per_round):
+            with timeit("agent_sample"):
+                batch = sample(self.schedule.batch_size)
             out = self.update_loss(batch)
             loss = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
             if not torch.isfinite(loss):
@@ -197,7 +211,7 @@ class SACAgent(Agent):
             self.target_update.step()
             totals += torch.stack([out[k].detach().float().reshape(()) for k in METRICS])
             self.updates += 1
-        return totals / self.cfg.updates_per_round
+        return totals / self.schedule.updates_per_round
 
     def parameters(self):
         return self.loss.parameters()

@@ -12,7 +12,7 @@ from torchrl.modules import MLP, ValueOperator
 from torchrl.objectives import SoftUpdate, TD3Loss
 
 from torchrl_sors.agents.base import Agent, Sample, check_finite
-from torchrl_sors.config import SACConfig, TD3Config
+from torchrl_sors.config import AgentConfig, TD3Config
 
 __all__ = ["TD3Agent", "GaussianExploration"]
 
@@ -74,23 +74,32 @@ class TD3Agent(Agent):
     (``policy_noise``, ``noise_clip``, like the exploration noise in half-ranges of each action
     dimension), the actor and the target nets updated every
     ``policy_delay`` Q-updates, Gaussian exploration noise. The schedule, batch size, ``gamma`` and
-    ``polyak`` are the run's ``sac.*`` (one schedule for both agents); ``td3.*`` holds the rest.
+    ``polyak`` are the run's ``agent.*`` (one schedule for both agents); ``td3.*`` holds the rest.
 
     ``update(batch)`` runs one update on a sampled batch (reward under ``("next", reward_key)``)
     and returns its metrics; ``actor`` is the deterministic policy (evaluation), ``collect_policy``
     adds the exploration noise.
 
     Examples:
-        >>> from torchrl_sors.config import EnvConfig, SACConfig, TD3Config
+        >>> from torchrl_sors.config import AgentConfig, EnvConfig, TD3Config
         >>> from torchrl_sors.envs import make_env
         >>> env = make_env(EnvConfig(name="hopper", id="Hopper-v5"), seed=0)
-        >>> agent = TD3Agent(env, TD3Config(hidden_sizes=[32, 32]), SACConfig(), reward_key="reward")
+        >>> agent = TD3Agent(env, TD3Config(hidden_sizes=[32, 32]), AgentConfig(), reward_key="reward")
         >>> batch = env.rollout(8, agent.collect_policy)
         >>> sorted(agent.update(batch)), sorted(agent.update(batch))  # policy_delay=2
         (['loss_qvalue'], ['loss_actor', 'loss_qvalue'])
     """
 
-    def __init__(self, env: EnvBase, cfg: TD3Config, schedule: SACConfig, *, reward_key: str, device: str = "cpu"):
+    def __init__(
+        self,
+        env: EnvBase,
+        cfg: TD3Config,
+        schedule: AgentConfig | None = None,
+        *,
+        reward_key: str,
+        device: str = "cpu",
+    ):
+        schedule = schedule or AgentConfig()
         spec = env.action_spec_unbatched.to(device)
         n_act = spec.shape[-1]
         cells = list(cfg.hidden_sizes)
@@ -153,10 +162,10 @@ class TD3Agent(Agent):
         return metrics
 
     def update_round(self, sample: Sample) -> dict[str, float]:
-        """A round of ``sac.updates_per_round`` updates on freshly sampled (and relabelled) batches."""
+        """A round of ``agent.updates_per_round`` updates on freshly sampled (and relabelled) batches."""
         values: dict[str, list] = {}
         for _ in range(self.rounds):
-            with timeit("sac_sample"):
+            with timeit("agent_sample"):
                 batch = sample(self.batch_size)
             for key, value in self.update(batch).items():
                 values.setdefault(key, []).append(value)

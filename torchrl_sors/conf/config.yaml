@@ -4,6 +4,7 @@
 defaults:
   - train_schema
   - reward: null  # reward=sors|rrd|ircr|delayed|dense (conf/reward/); null: from algo
+  - agent: null  # agent=sac|td3 (conf/agent/); null: from algo
   - override hydra/launcher: sors_joblib  # conf/hydra/launcher/sors_joblib.yaml: joblib, n_jobs=2
   - _self_
 

@@ -3,7 +3,7 @@ groups, IRCR's steps), and the transforms that give a batch the learned reward."
 
 from torchrl_sors.data.episode_index import CompleteEpisodes, EpisodeIndex, FlatSteps
 from torchrl_sors.data.group_sampler import TrajectoryGroupSampler
-from torchrl_sors.data.guidance_reward import EpisodeStepSampler, GuidanceReward
+from torchrl_sors.data.guidance_reward import GuidanceReward, TrajectoryStepSampler
 from torchrl_sors.data.pair_sampler import TrajectoryPairSampler
 from torchrl_sors.data.relabel_cache import RelabelCache
 from torchrl_sors.data.reward_relabel import RewardRelabel
@@ -11,7 +11,7 @@ from torchrl_sors.data.reward_relabel import RewardRelabel
 __all__ = [
     "CompleteEpisodes",
     "EpisodeIndex",
-    "EpisodeStepSampler",
+    "TrajectoryStepSampler",
     "FlatSteps",
     "GuidanceReward",
     "RelabelCache",

@@ -101,3 +101,24 @@ def _unseen_rows_message(name: str, rows: int) -> str:
         "so it would never see those: build its buffer before the first write of the shared storage, or "
         "restore its state saved with the storage's (load_state_dict / loads)."
     )
+
+
+def _subset_steps(
+    length: torch.Tensor, subset_size: int, generator: torch.Generator | None, device
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """For episodes of ``length`` steps, a uniform random subset of ``min(subset_size, T)`` distinct
+    steps of each, drawn all at once; returns ``(episode_id, step, size)``: each chosen step's episode
+    (position in ``length``) and step number (time order within each episode), and each subset's size.
+
+    Each episode's steps are ordered by a uniform key (episodes stay in place: a stable sort by
+    episode after the sort by key) and the first ``size`` of each are kept, then put back in order.
+    """
+    size = length.clamp(max=subset_size)
+    owner = torch.repeat_interleave(torch.arange(length.numel()), length)
+    start = length.cumsum(0) - length
+    order = torch.rand(owner.numel(), generator=generator, device=device).cpu().argsort()
+    order = order[owner[order].argsort(stable=True)]
+    keep = torch.arange(owner.numel()) - start[owner] < size[owner]
+    chosen = order[keep].sort().values
+    episode_id = owner[chosen]
+    return episode_id, chosen - start[episode_id], size

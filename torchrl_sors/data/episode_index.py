@@ -35,7 +35,7 @@ class EpisodeIndex(EpisodeTable):
     """Tracks which steps of a replay storage form complete, intact episodes, and their sparse returns.
 
     The bookkeeping shared by the episode samplers (:class:`~torchrl_sors.TrajectoryPairSampler`,
-    :class:`~torchrl_sors.EpisodeStepSampler`, :class:`~torchrl_sors.EpisodeSubsetSampler`): for
+    :class:`~torchrl_sors.TrajectoryStepSampler`, :class:`~torchrl_sors.TrajectorySubsetSampler`): for
     every complete episode still whole in the storage, the storage rows of its steps (in time
     order), its length and its sparse return ``sum_t discount**t r_t`` of ``reward_key``. It draws
     nothing itself (:meth:`sample` raises); as the sampler of a buffer it learns about episodes as
@@ -272,7 +272,7 @@ class EpisodeIndex(EpisodeTable):
     def sample(self, storage: Storage, batch_size: int):
         raise NotImplementedError(
             f"{type(self).__name__} only tracks episodes; draw with a subclass: TrajectoryPairSampler "
-            "(pairs of episodes), EpisodeStepSampler (steps, IRCR) or EpisodeSubsetSampler (step subsets, RRD)."
+            "(pairs of episodes), TrajectoryStepSampler (steps, IRCR) or TrajectorySubsetSampler (step subsets, RRD)."
         )
 
     def _sample_info(self, info: dict, storage: Storage) -> dict:

@@ -8,6 +8,7 @@ from tensordict.utils import NestedKey
 from torchrl.data.replay_buffers import Storage
 
 from torchrl_sors.data.episode_index import EpisodeIndex
+from torchrl_sors.data.pair_sampler import _check_steps_per_episode, _episode_steps
 
 __all__ = ["TrajectoryGroupSampler"]
 
@@ -45,6 +46,8 @@ class TrajectoryGroupSampler(EpisodeIndex):
         group_size (int): distinct episodes per group, k >= 2. Defaults to 4.
         num_members (int, optional): one independent set of groups per ensemble member; ``None``:
             one set shared by all members. Defaults to ``None``.
+        steps_per_episode (int, optional): random steps of each episode, with ``"return_scale"``
+            per step, as in :class:`~torchrl_sors.TrajectoryPairSampler`. ``None`` (default): whole episodes.
         discount, generator, traj_key, done_key, reward_key, start_key: as in
             :class:`~torchrl_sors.EpisodeIndex`.
 
@@ -89,11 +92,13 @@ class TrajectoryGroupSampler(EpisodeIndex):
         num_members: int | None = None,
         discount: float = 1.0,
         generator: torch.Generator | None = None,
+        steps_per_episode: int | None = None,
         traj_key: NestedKey = ("collector", "traj_ids"),
         done_key: NestedKey = ("next", "done"),
         reward_key: NestedKey = ("next", "reward"),
         start_key: NestedKey | None = "step_count",
     ):
+        self.steps_per_episode = _check_steps_per_episode(type(self).__name__, steps_per_episode, discount)
         self.num_groups = _positive_int("num_groups", num_groups)
         self.group_size = _positive_int("group_size", group_size, 2)
         self.num_members = None if num_members is None else _positive_int("num_members", num_members)
@@ -140,8 +145,10 @@ class TrajectoryGroupSampler(EpisodeIndex):
                     f"need at least {k}. Check `sampler.ready` before sampling."
                 )
             episodes = self._draw_distinct(n, self.num_groups * (self.num_members or 1)).reshape(-1)
-            index, episode_id = self.episode_steps(episodes)
+            index, episode_id, scale = _episode_steps(self, episodes, stored.lengths, self._draw_generator())
         info = {"episode_id": episode_id, "episode_return": stored.returns[episodes][episode_id].float()}
+        if scale is not None:
+            info["return_scale"] = scale
         if self.num_members is not None:
             info["member_id"] = episode_id // (k * self.num_groups)
         return index, self._sample_info(info, storage)

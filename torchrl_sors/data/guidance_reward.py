@@ -20,10 +20,10 @@ from torchrl.envs.transforms import Transform
 
 from torchrl_sors.data.episode_index import EpisodeIndex
 
-__all__ = ["EpisodeStepSampler", "GuidanceReward"]
+__all__ = ["TrajectoryStepSampler", "GuidanceReward"]
 
 
-class EpisodeStepSampler(EpisodeIndex):
+class TrajectoryStepSampler(EpisodeIndex):
     """Draws steps uniformly among the steps of the stored complete episodes, each with its episode's return.
 
     The sampler of the SAC buffer under IRCR (Gangwani, Zhou, Peng, NeurIPS 2020): a step is
@@ -53,7 +53,7 @@ class EpisodeStepSampler(EpisodeIndex):
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-        >>> sampler = EpisodeStepSampler()
+        >>> sampler = TrajectoryStepSampler()
         >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), sampler=sampler, batch_size=8)
         >>> steps = TensorDict(  # episodes of 1 and 3 steps (returns 1.0 and 3.0), then an open one
         ...     {"collector": {"traj_ids": torch.tensor([0, 1, 1, 1, 2])},
@@ -101,7 +101,7 @@ class GuidanceReward(Transform):
     The range is read when the batch is transformed; should a write on another thread change it
     in between, the value is clipped to ``[0, 1]``.
 
-    Appended to the buffer whose sampler is ``sampler`` (an :class:`EpisodeStepSampler`, which
+    Appended to the buffer whose sampler is ``sampler`` (an :class:`TrajectoryStepSampler`, which
     writes ``"episode_return"``), it writes ``[B, 1]`` float32 under ``out_key``; the env reward is
     never overwritten. SAC reads it with ``SACLoss.set_keys(reward="guidance_reward")``. The sampler
     is held by reference.
@@ -118,7 +118,7 @@ class GuidanceReward(Transform):
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-        >>> sampler = EpisodeStepSampler()
+        >>> sampler = TrajectoryStepSampler()
         >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), sampler=sampler, batch_size=6)
         >>> rb.append_transform(GuidanceReward(sampler))  # doctest: +ELLIPSIS
         TensorDictReplayBuffer(...)
@@ -145,7 +145,7 @@ class GuidanceReward(Transform):
         if not isinstance(sampler, EpisodeIndex):
             raise TypeError(
                 f"GuidanceReward: sampler={type(sampler).__name__} must be an EpisodeIndex (e.g. the "
-                "EpisodeStepSampler of the buffer) to know the stored episodes' returns."
+                "TrajectoryStepSampler of the buffer) to know the stored episodes' returns."
             )
         if unravel_key(out_key) in (("next", "reward"), "reward"):
             raise ValueError(
@@ -178,7 +178,7 @@ class GuidanceReward(Transform):
         if ret is None:
             raise KeyError(
                 f"GuidanceReward: the batch has no {key!r} entry (each step's episode return). "
-                "EpisodeStepSampler writes it; set return_key= if yours is named otherwise."
+                "TrajectoryStepSampler writes it; set return_key= if yours is named otherwise."
             )
         low, high = self.return_range()
         if self.check_finite and not (torch.isfinite(ret).all() and abs(low) + abs(high) < float("inf")):

@@ -8,6 +8,7 @@ from tensordict.utils import NestedKey
 from torchrl.data.replay_buffers import Storage
 
 from torchrl_sors.data import episode_index as episode_index
+from torchrl_sors.data._episode_layout import _subset_steps
 from torchrl_sors.data.episode_index import EpisodeIndex
 
 __all__ = ["TrajectoryPairSampler"]
@@ -20,6 +21,30 @@ def _read(storage: Storage, index: torch.Tensor, keys: list) -> TensorDictBase:
     which wraps it here, e.g. to count the rows its bookkeeping reads, keeps working.
     """
     return episode_index._read(storage, index, keys, "TrajectoryPairSampler")
+
+
+def _check_steps_per_episode(owner: str, steps: int | None, discount: float) -> int | None:
+    if steps is None:
+        return None
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"{owner}: steps_per_episode={steps!r} must be a positive integer or None.")
+    if discount != 1.0:
+        raise ValueError(
+            f"{owner}: steps_per_episode={steps} scales a subset's reward sum to the whole episode's, "
+            f"which is the return only without discounting; got discount={discount} (use discount=1.0)."
+        )
+    return steps
+
+
+def _episode_steps(index: EpisodeIndex, episodes: torch.Tensor, lengths: torch.Tensor, gen) -> tuple:
+    """``(rows, episode_id, return_scale)`` of the steps of the stored episodes at ``episodes``:
+    all steps (scale ``None``), or ``index.steps_per_episode`` random ones of each, scaled by ``T / |I|``."""
+    if index.steps_per_episode is None:
+        return (*index.episode_steps(episodes), None)
+    length = lengths[episodes]
+    episode_id, step, size = _subset_steps(length, index.steps_per_episode, gen, gen.device if gen else "cpu")
+    rows = index.step_rows(episodes[episode_id], step)
+    return rows, episode_id, (length / size)[episode_id].float()
 
 
 class TrajectoryPairSampler(EpisodeIndex):
@@ -62,16 +87,25 @@ class TrajectoryPairSampler(EpisodeIndex):
       0.5 on a tie.
     - ``"member_id"`` (int64, only with ``num_members``): the ensemble member whose block it is.
 
+    With ``steps_per_episode=K`` each episode contributes ``min(K, T)`` distinct steps drawn
+    uniformly (in time order) instead of all ``T``, and every step carries ``"return_scale"``
+    (float32) ``T / min(K, T)``: :class:`~torchrl_sors.PreferenceLoss` then predicts each return as
+    that scale times the subset's reward sum, an unbiased estimate of the full sum (RRD's estimator,
+    Ren et al., ICLR 2022; T-REX trains on snippets). A pair sample then has at most ``2 K`` steps
+    per pair instead of two whole episodes.
+
     Keyword Args:
         num_pairs (int): pairs per sample (per member). Defaults to 10, the paper's.
         num_members (int, optional): draw one independent set of pairs per ensemble member (the
             authors' code). ``None``: one set shared by all members. Defaults to ``None``.
         discount (float): discount of the sparse return used for the label: 1 in the authors'
             code; the paper orders trajectories by their discounted return (Sec. III, Eq. 1), so
-            ``preset=paper`` uses ``sac.gamma`` here and in :class:`~torchrl_sors.PreferenceLoss`.
+            ``preset=paper`` uses ``agent.gamma`` here and in :class:`~torchrl_sors.PreferenceLoss`.
             Defaults to 1.0.
         generator (torch.Generator, optional): the generator of the pair draws; ``None`` uses
             torch's global one. Kept in :meth:`state_dict`. Defaults to ``None``.
+        steps_per_episode (int, optional): draw this many random steps of each episode (see
+            above); needs ``discount=1``. ``None`` (default): whole episodes, the paper's.
         traj_key / done_key / reward_key (NestedKey): stored entries of the trajectory id, the
             episode end and the sparse (delayed) reward.
         start_key (NestedKey, optional): stored entry that marks an episode's first step (see
@@ -119,11 +153,13 @@ class TrajectoryPairSampler(EpisodeIndex):
         num_members: int | None = None,
         discount: float = 1.0,
         generator: torch.Generator | None = None,
+        steps_per_episode: int | None = None,
         traj_key: NestedKey = ("collector", "traj_ids"),
         done_key: NestedKey = ("next", "done"),
         reward_key: NestedKey = ("next", "reward"),
         start_key: NestedKey | None = "step_count",
     ):
+        self.steps_per_episode = _check_steps_per_episode(type(self).__name__, steps_per_episode, discount)
         if isinstance(num_pairs, bool) or not isinstance(num_pairs, int) or num_pairs < 1:
             raise ValueError(f"TrajectoryPairSampler: num_pairs={num_pairs!r} must be a positive integer.")
         if num_members is not None and (
@@ -165,7 +201,7 @@ class TrajectoryPairSampler(EpisodeIndex):
             second = torch.randint(n - 1, (num_pairs,), generator=gen, device=first.device)
             second += second >= first  # distinct from `first`, uniform over the others
             episodes = torch.stack([first, second], -1).reshape(-1).cpu()
-            index, episode_id = self.episode_steps(episodes)
+            index, episode_id, scale = _episode_steps(self, episodes, stored.lengths, gen)
         returns = stored.returns[episodes].view(-1, 2)
         label = torch.where(returns[:, 0] == returns[:, 1], 0.5, (returns[:, 0] > returns[:, 1]).double())
         info = {
@@ -173,6 +209,8 @@ class TrajectoryPairSampler(EpisodeIndex):
             "episode_return": returns.reshape(-1)[episode_id].float(),
             "pair_label": label[episode_id // 2].float(),
         }
+        if scale is not None:
+            info["return_scale"] = scale
         if self.num_members is not None:
             info["member_id"] = episode_id // (2 * self.num_pairs)
         return index, self._sample_info(info, storage)
@@ -187,7 +225,8 @@ class TrajectoryPairSampler(EpisodeIndex):
         return self.draw(storage, self.num_pairs, keys=keys)
 
     def __repr__(self) -> str:
+        subset = "" if self.steps_per_episode is None else f", steps_per_episode={self.steps_per_episode}"
         return (
-            f"{type(self).__name__}(num_pairs={self.num_pairs}, num_members={self.num_members}, "
+            f"{type(self).__name__}(num_pairs={self.num_pairs}, num_members={self.num_members}{subset}, "
             f"episodes={self.num_episodes}, open={len(self._open)})"
         )

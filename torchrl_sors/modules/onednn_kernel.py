@@ -17,7 +17,7 @@ are summed in fp32: rewards carry about 1e-3 relative error, gradients about 5e-
 parameters and gradients that the optimiser sees stay fp32.
 
 The whole-batch activations are 5 MB arrays per member and layer in bf16; their first touch
-costs page faults unless freed memory is kept by the allocator (see :mod:`torchrl_sors.trainer.heap`).
+costs page faults unless freed memory is kept by the allocator (see :mod:`torchrl_sors.trainer.malloc`).
 ``_linear_pointwise`` is an internal op of PyTorch's oneDNN backend, not a public API:
 :func:`onednn_available` checks for it, and ``PreferenceLoss(kernel="auto")`` falls back to
 autograd where it is missing; the tests check the kernel against autograd.

@@ -2,10 +2,10 @@
 
 from torchrl_sors.objectives.preference_loss import PreferenceLoss
 from torchrl_sors.objectives.ranking import bradley_terry_loss, episode_returns, plackett_luce_loss
-from torchrl_sors.objectives.return_decomposition import EpisodeSubsetSampler, ReturnDecompositionLoss
+from torchrl_sors.objectives.return_decomposition import ReturnDecompositionLoss, TrajectorySubsetSampler
 
 __all__ = [
-    "EpisodeSubsetSampler",
+    "TrajectorySubsetSampler",
     "PreferenceLoss",
     "ReturnDecompositionLoss",
     "bradley_terry_loss",

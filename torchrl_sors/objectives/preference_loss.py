@@ -61,6 +61,11 @@ class PreferenceLoss(LossModule):
     ``ValueError`` (draw pairs with ``TrajectoryPairSampler(num_members=None)``) rather than
     silently training on the union of the members' pairs.
 
+    **Step subsets** (a sampler's ``steps_per_episode=K``): when the sample carries
+    ``return_scale`` (per step, ``T / |I|`` of its episode), each predicted return is
+    ``return_scale * sum_{t in I} r(s_t, a_t)`` over the episode's sampled steps ``I``, an unbiased
+    estimate of the whole episode's sum (RRD's estimator); it needs ``discount=1``.
+
     Returns a TensorDict with ``loss_preference`` and detached metrics: ``accuracy`` (share of
     non-tied pairs that the model (each member) orders as the label) and ``return_gap`` (mean
     absolute difference of the predicted returns of a pair).
@@ -168,12 +173,15 @@ class PreferenceLoss(LossModule):
             pair_label (NestedKey): the label of each step's pair.
             member_id (NestedKey): the ensemble member a step's pair belongs to (optional entry).
             episode_return (NestedKey): the sparse return of each step's episode (``group_size > 2``).
+            return_scale (NestedKey): ``T / |I|`` of each step's episode in a sample of step subsets
+                (optional entry).
         """
 
         episode_id: NestedKey = "episode_id"
         pair_label: NestedKey = "pair_label"
         member_id: NestedKey = "member_id"
         episode_return: NestedKey = "episode_return"
+        return_scale: NestedKey = "return_scale"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -328,6 +336,14 @@ class PreferenceLoss(LossModule):
                     "every pair as one set."
                 )
             rewards = module_step_rewards(self.reward_network, tensordict, (episode_id.numel(),), "PreferenceLoss")
+        scale = tensordict.get(keys.return_scale, None)
+        if scale is not None:  # step subsets: each return estimated as T/|I| times the subset's sum
+            if self.discount != 1.0:
+                raise ValueError(
+                    f"PreferenceLoss: the sample has {keys.return_scale!r} (step subsets), which estimate "
+                    f"undiscounted returns; this loss has discount={self.discount} (use discount=1.0)."
+                )
+            rewards = rewards * scale.reshape(-1).to(rewards.dtype)
         returns = episode_returns(rewards, episode_id, num_episodes, discount=self.discount)
         if k == 2:
             step_label = step_label.to(returns.dtype)

@@ -22,13 +22,14 @@ from torchrl.data.replay_buffers import Storage
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import _reduce
 
+from torchrl_sors.data._episode_layout import _subset_steps
 from torchrl_sors.data.episode_index import EpisodeIndex
 from torchrl_sors.modules.step_rewards import check_reward_module, module_step_rewards
 
-__all__ = ["EpisodeSubsetSampler", "ReturnDecompositionLoss"]
+__all__ = ["TrajectorySubsetSampler", "ReturnDecompositionLoss"]
 
 
-class EpisodeSubsetSampler(EpisodeIndex):
+class TrajectorySubsetSampler(EpisodeIndex):
     """Draws episodes, and for each a random subset of its steps, for the RRD loss.
 
     Each sample (Ren, Guo, Zhou, Peng, ICLR 2022) is ``batch_size`` episodes drawn
@@ -59,7 +60,7 @@ class EpisodeSubsetSampler(EpisodeIndex):
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-        >>> sampler = EpisodeSubsetSampler(subset_size=3)
+        >>> sampler = TrajectorySubsetSampler(subset_size=3)
         >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), sampler=sampler, batch_size=4)
         >>> steps = TensorDict(  # episodes of 2 and 5 steps, returns 1.0 and 5.0
         ...     {"collector": {"traj_ids": torch.tensor([0, 0, 1, 1, 1, 1, 1])},
@@ -89,7 +90,7 @@ class EpisodeSubsetSampler(EpisodeIndex):
         start_key: NestedKey | None = "step_count",
     ):
         if isinstance(subset_size, bool) or not isinstance(subset_size, int) or subset_size < 1:
-            raise ValueError(f"EpisodeSubsetSampler: subset_size={subset_size!r} must be a positive integer.")
+            raise ValueError(f"TrajectorySubsetSampler: subset_size={subset_size!r} must be a positive integer.")
         self.subset_size = subset_size
         super().__init__(
             generator=generator, traj_key=traj_key, done_key=done_key, reward_key=reward_key, start_key=start_key
@@ -107,18 +108,8 @@ class EpisodeSubsetSampler(EpisodeIndex):
             device = gen.device if gen else "cpu"
             episodes = torch.randint(lengths.numel(), (batch_size,), generator=gen, device=device).cpu()
             length = lengths[episodes]
-            size = length.clamp(max=self.subset_size)
-            # Subsets without replacement, all at once: order each drawn episode's steps by a uniform
-            # key (episodes stay in place: stable sort by episode after the sort by key) and keep the
-            # first |I| of each; then back to episode-major, time order.
-            owner = torch.repeat_interleave(torch.arange(batch_size), length)
-            start = length.cumsum(0) - length
-            order = torch.rand(owner.numel(), generator=gen, device=device).cpu().argsort()
-            order = order[owner[order].argsort(stable=True)]
-            keep = torch.arange(owner.numel()) - start[owner] < size[owner]
-            chosen = order[keep].sort().values
-            episode_id = owner[chosen]
-            index = self.step_rows(episodes[episode_id], chosen - start[episode_id])
+            episode_id, step, size = _subset_steps(length, self.subset_size, gen, device)  # without replacement
+            index = self.step_rows(episodes[episode_id], step)
         info = {
             "episode_id": episode_id,
             "episode_return": returns[episodes][episode_id].float(),
@@ -143,7 +134,7 @@ class ReturnDecompositionLoss(LossModule):
     predicted return scales the subset's reward sum up to the whole episode. ``|I_e|`` is the
     number of steps of ``e`` in the sample.
 
-    Input layout (what :class:`EpisodeSubsetSampler` writes; any source works): a flat ``[N]``
+    Input layout (what :class:`TrajectorySubsetSampler` writes; any source works): a flat ``[N]``
     tensordict with the reward module's ``in_keys`` per step, ``"episode_id"`` (int, the step's
     episode), ``"episode_return"`` and ``"episode_length"`` (the episode's ``R`` and ``T``, on every
     step of it).
@@ -233,7 +224,7 @@ class ReturnDecompositionLoss(LossModule):
         missing = [key for key in self.in_keys if tensordict.get(key, None) is None]
         if missing:
             raise KeyError(
-                f"ReturnDecompositionLoss: the sample has no {missing} entries. EpisodeSubsetSampler writes "
+                f"ReturnDecompositionLoss: the sample has no {missing} entries. TrajectorySubsetSampler writes "
                 "'episode_id', 'episode_return' and 'episode_length' into every sample; the reward module reads "
                 f"{list(self.reward_network.in_keys)}; name yours with loss.set_keys(...). Entries present: "
                 f"{sorted(map(str, tensordict.keys(True, True)))}."
@@ -248,7 +239,7 @@ class ReturnDecompositionLoss(LossModule):
         rewards = module_step_rewards(self.reward_network, tensordict, (n,), "ReturnDecompositionLoss")
         num_episodes = int(episode_id.max()) + 1
         count = torch.bincount(episode_id, minlength=num_episodes)
-        present = count > 0  # ids with no step (none from EpisodeSubsetSampler) are left out
+        present = count > 0  # ids with no step (none from TrajectorySubsetSampler) are left out
 
         def per_episode(key):  # an entry repeated on every step of an episode, once per episode
             value = tensordict.get(key).reshape(n).to(rewards.dtype)

@@ -50,5 +50,5 @@ def make_reward_source(cfg, env, storage) -> RewardSource:
             device=cfg.device,
         )
     if rc.source == Choice.rrd:
-        return RRDReward(env, storage, rc, steps_per_round=cfg.sac.updates_per_round, device=cfg.device)
+        return RRDReward(env, storage, rc, steps_per_round=cfg.agent.updates_per_round, device=cfg.device)
     return REWARD_SOURCES[rc.source]()

@@ -5,14 +5,14 @@ from __future__ import annotations
 from torchrl.data import TensorDictReplayBuffer
 from torchrl.data.replay_buffers import Storage
 
-from torchrl_sors.data.guidance_reward import EpisodeStepSampler, GuidanceReward
+from torchrl_sors.data.guidance_reward import GuidanceReward, TrajectoryStepSampler
 from torchrl_sors.rewards.base import RewardSource
 
 __all__ = ["IRCRReward"]
 
 
 class IRCRReward(RewardSource):
-    """The agent samples steps of complete stored episodes only (:class:`~torchrl_sors.EpisodeStepSampler`),
+    """The agent samples steps of complete stored episodes only (:class:`~torchrl_sors.TrajectoryStepSampler`),
     each credited with its episode's min-max normalised return (:class:`~torchrl_sors.GuidanceReward`).
     Nothing is learned; the agent may update once a complete episode is stored. The sampler's
     state is part of the agent buffer's, so it needs no entry of its own in the checkpoint.
@@ -28,7 +28,7 @@ class IRCRReward(RewardSource):
     key = "guidance_reward"
 
     def __init__(self):
-        self.sampler = EpisodeStepSampler()
+        self.sampler = TrajectoryStepSampler()
 
     def agent_buffer(self, storage: Storage) -> TensorDictReplayBuffer:
         buffer = TensorDictReplayBuffer(storage=storage, sampler=self.sampler)

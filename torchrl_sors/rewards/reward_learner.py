@@ -58,10 +58,10 @@ class RewardLearner:
         >>> learner = RewardLearner(PreferenceLoss(net), torch.optim.Adam(net.parameters()), sample,
         ...                         steps=5, concurrent=True)
         >>> learner.submit()
-        >>> metrics = learner.collect()   # waits for the round, then copies it into learner.reward_net
+        >>> metrics = learner.collect()   # waits for the round, then copies it into learner.reward_network
         >>> sorted(metrics), metrics["steps"]
         (['accuracy', 'loss', 'return_gap', 'steps'], 5)
-        >>> learner.reward_net is net
+        >>> learner.reward_network is net
         False
         >>> learner.close()
     """
@@ -80,9 +80,9 @@ class RewardLearner:
             raise ValueError(f"RewardLearner: steps={steps!r} must be a positive integer.")
         self.loss, self.optimizer, self.sample = loss, optimizer, sample
         self.steps, self.concurrent = steps, concurrent
-        self.trained_net = loss.reward_network
+        self.trained_network = loss.reward_network
         #: The network that relabels SAC batches: the trained one, or its last collected copy.
-        self.reward_net = copy.deepcopy(self.trained_net) if concurrent else self.trained_net
+        self.reward_network = copy.deepcopy(self.trained_network) if concurrent else self.trained_network
         self._flush_denormal = flush_denormal
         self._executor: ThreadPoolExecutor | None = None  # started by the first concurrent submit
         self._future: Future | None = None
@@ -97,7 +97,7 @@ class RewardLearner:
                 out["loss_preference"].backward()
                 self.optimizer.step()
                 totals += torch.stack([out["loss_preference"].detach(), out["accuracy"], out["return_gap"]])
-        if not all(torch.isfinite(p).all() for p in self.trained_net.parameters()):
+        if not all(torch.isfinite(p).all() for p in self.trained_network.parameters()):
             raise FloatingPointError("non-finite reward network parameters")
         loss, accuracy, gap = (totals / self.steps).tolist()
         return {"loss": loss, "accuracy": accuracy, "return_gap": gap, "steps": self.steps}
@@ -132,13 +132,13 @@ class RewardLearner:
         return self._future is not None or self._done is not None
 
     def collect(self) -> dict[str, float] | None:
-        """Waits for the submitted round, publishes its weights to :attr:`reward_net` and returns
+        """Waits for the submitted round, publishes its weights to :attr:`reward_network` and returns
         its mean loss, accuracy and return gap (``None`` if no round was pending)."""
         self.wait()
         done, self._done = self._done, None
-        if done is not None and self.reward_net is not self.trained_net:
+        if done is not None and self.reward_network is not self.trained_network:
             with torch.no_grad():
-                for published, trained in zip(self.reward_net.parameters(), self.trained_net.parameters()):
+                for published, trained in zip(self.reward_network.parameters(), self.trained_network.parameters()):
                     published.copy_(trained)
         return done
 
@@ -146,18 +146,19 @@ class RewardLearner:
     def state_dict(self) -> dict:
         """Waits for a round in flight, then returns the trained and relabelling nets' state."""
         self.wait()
-        state = {"trained_net": self.trained_net.state_dict(), "optimizer": self.optimizer.state_dict()}
-        if self.reward_net is not self.trained_net:
-            state["reward_net"] = self.reward_net.state_dict()
+        state = {"trained_network": self.trained_network.state_dict(), "optimizer": self.optimizer.state_dict()}
+        if self.reward_network is not self.trained_network:
+            state["reward_network"] = self.reward_network.state_dict()
         if self._done is not None:
             state["done"] = dict(self._done)
         return state
 
     def load_state_dict(self, state: dict) -> None:
         self.wait()
-        self.trained_net.load_state_dict(state["trained_net"])
+        trained = state["trained_network"] if "trained_network" in state else state["trained_net"]  # earlier name
+        self.trained_network.load_state_dict(trained)
         self.optimizer.load_state_dict(state["optimizer"])
-        self.reward_net.load_state_dict(state.get("reward_net", state["trained_net"]))
+        self.reward_network.load_state_dict(state.get("reward_network", state.get("reward_net", trained)))
         self._done = state.get("done")
 
     def close(self) -> None:

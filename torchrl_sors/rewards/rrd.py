@@ -14,7 +14,7 @@ from torchrl.modules import MLP
 from torchrl_sors.config import RewardConfig
 from torchrl_sors.data.reward_relabel import RewardRelabel
 from torchrl_sors.objectives.preference_loss import module_step_rewards
-from torchrl_sors.objectives.return_decomposition import EpisodeSubsetSampler, ReturnDecompositionLoss
+from torchrl_sors.objectives.return_decomposition import ReturnDecompositionLoss, TrajectorySubsetSampler
 from torchrl_sors.rewards.base import RewardSource, crossed
 from torchrl_sors.rewards.diagnostics import reward_diagnostics
 
@@ -52,15 +52,15 @@ class RRDReward(RewardSource):
     def __init__(self, env: EnvBase, storage: Storage, rc: RewardConfig, *, steps_per_round: int = 50, device=None):
         self.storage, self.steps_per_round = storage, steps_per_round
         self.update_every, self.kendall_episodes = rc.update_every, rc.kendall_episodes
-        self.sampler = EpisodeSubsetSampler(subset_size=rc.rrd_subset_size)
+        self.sampler = TrajectorySubsetSampler(subset_size=rc.rrd_subset_size)
         self.rb = TensorDictReplayBuffer(storage=storage, sampler=self.sampler, batch_size=rc.rrd_episodes)
         mlp = MLP(out_features=1, num_cells=list(rc.rrd_hidden_sizes), activation_class=torch.nn.ReLU, device=device)
-        self.reward_net = TensorDictModule(mlp, in_keys=["observation", "action"], out_keys=["learned_reward"])
+        self.reward_network = TensorDictModule(mlp, in_keys=["observation", "action"], out_keys=["learned_reward"])
         with torch.no_grad():
-            self.reward_net(env.fake_tensordict().to(device))  # initialise the lazy layers
-        self.loss = ReturnDecompositionLoss(self.reward_net)
-        self.optim = torch.optim.Adam(self.reward_net.parameters(), lr=rc.rrd_lr)
-        self.relabel = RewardRelabel(self.reward_net)
+            self.reward_network(env.fake_tensordict().to(device))  # initialise the lazy layers
+        self.loss = ReturnDecompositionLoss(self.reward_network)
+        self.optim = torch.optim.Adam(self.reward_network.parameters(), lr=rc.rrd_lr)
+        self.relabel = RewardRelabel(self.reward_network)
 
     # ---- the reward-source protocol ------------------------------------------------------------
     def agent_buffer(self, storage: Storage) -> TensorDictReplayBuffer:
@@ -81,7 +81,7 @@ class RRDReward(RewardSource):
         metrics = {"reward/loss_rrd": self.fit(self.steps_per_round)}
         self.updates += self.steps_per_round
         if crossed(before, after, self.update_every) or self.updates == self.steps_per_round:
-            if not all(torch.isfinite(p).all() for p in self.reward_net.parameters()):
+            if not all(torch.isfinite(p).all() for p in self.reward_network.parameters()):
                 raise FloatingPointError("non-finite RRD reward parameters")
             metrics.update(reward_diagnostics(self, self.storage, self.kendall_episodes))
         return metrics
@@ -91,7 +91,7 @@ class RRDReward(RewardSource):
 
     def fit(self, steps: int) -> float:
         """``steps`` least-squares steps, each on a fresh sample; returns their mean loss."""
-        keys = [*self.reward_net.in_keys, ("next", "done")]
+        keys = [*self.reward_network.in_keys, ("next", "done")]
         losses = []
         with timeit("reward_update"):
             for _ in range(steps):
@@ -105,7 +105,7 @@ class RRDReward(RewardSource):
 
     def step_rewards(self, steps) -> torch.Tensor:
         """r_theta of every row of ``steps``, flat."""
-        return module_step_rewards(self.reward_net, steps, (steps.numel(),), "RRD diagnostics")
+        return module_step_rewards(self.reward_network, steps, (steps.numel(),), "RRD diagnostics")
 
     def state_dict(self) -> dict:
         return {"rrd": self.rrd_state()}
@@ -115,12 +115,12 @@ class RRDReward(RewardSource):
 
     def rrd_state(self) -> dict:
         return {
-            "reward_net": self.reward_net.state_dict(),
+            "reward_network": self.reward_network.state_dict(),
             "optim": self.optim.state_dict(),
             "sampler": self.sampler.state_dict(),
         }
 
     def load_rrd_state(self, state: dict) -> None:
-        self.reward_net.load_state_dict(state["reward_net"])
+        self.reward_network.load_state_dict(state["reward_network" if "reward_network" in state else "reward_net"])
         self.optim.load_state_dict(state["optim"])
         self.sampler.load_state_dict(state["sampler"])

@@ -34,7 +34,7 @@ class SORSReward(RewardSource):
 
     Attributes: ``pairs`` (the pair or group sampler: the episode bookkeeping), ``pair_rb`` (a
     buffer over ``storage`` that draws with it), ``learner`` (a :class:`RewardLearner`),
-    ``reward_net`` (the relabelling net; a copy of the trained one if ``rc.concurrent``),
+    ``reward_network`` (the relabelling net; a copy of the trained one if ``rc.concurrent``),
     ``relabel`` (a :class:`RewardRelabel` of it) and ``relabel_cache`` (a :class:`RelabelCache`
     over it: each stored row's r_theta computed once per reward round, through ``relabel``).
     The trainer builds it; see :class:`~torchrl_sors.trainer.Trainer` for a run.
@@ -86,6 +86,7 @@ class SORSReward(RewardSource):
             "num_members": rc.num_members if rc.per_member_pairs else None,
             "discount": rc.discount,
             "generator": torch.Generator().manual_seed(seed + 7919) if rc.concurrent else None,
+            "steps_per_episode": rc.steps_per_episode,
         }
         if rc.group_size == 2:
             self.pairs = TrajectoryPairSampler(num_pairs=rc.num_pairs, **common)
@@ -115,8 +116,8 @@ class SORSReward(RewardSource):
         self.learner = RewardLearner(
             loss, optim, sample, steps=rc.steps_per_update, concurrent=rc.concurrent, flush_denormal=flush_denormal
         )
-        self.reward_net = self.learner.reward_net  # relabels; a copy of the trained net if concurrent
-        self.relabel = RewardRelabel(self.reward_net)  # fresh r_theta on every batch ...
+        self.reward_network = self.learner.reward_network  # relabels; a copy of the trained net if concurrent
+        self.relabel = RewardRelabel(self.reward_network)  # fresh r_theta on every batch ...
         # ... computed once per stored row and reward round
         self.relabel_cache = RelabelCache(self.relabel, capacity)
         self.storage, self.update_every, self.kendall_episodes = storage, rc.update_every, rc.kendall_episodes
@@ -170,7 +171,7 @@ class SORSReward(RewardSource):
 
     def step_rewards(self, steps) -> torch.Tensor:
         """r_theta of every row of ``steps`` (the relabelling net's), flat."""
-        return self.reward_net.reward(self.reward_net.inputs(steps)).reshape(-1)
+        return self.reward_network.reward(self.reward_network.inputs(steps)).reshape(-1)
 
     def state_dict(self) -> dict:
         """The learner's, the sampler's and the cache's state (a round in flight is finished first)."""

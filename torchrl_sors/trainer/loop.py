@@ -4,10 +4,10 @@ One loop serves every pair of a reward source (:mod:`torchrl_sors.rewards`: SORS
 r_theta, RRD, IRCR, the env's delayed or dense reward) and an agent (:mod:`torchrl_sors.agents`:
 SAC, TD3); the trainer calls their protocols and never asks which ones it has. The schedule
 (Memarian, Goo et al., IROS 2021, Sec. VI; defaults in :mod:`torchrl_sors.config`): after
-``warmup_steps``, every collected batch of ``sac.update_every`` env steps the reward source updates
+``warmup_steps``, every collected batch of ``agent.update_every`` env steps the reward source updates
 on its own schedule (SORS: ``reward.steps_per_update`` SGD steps of the preference loss every
 ``reward.update_every`` env steps), then, once the source is ready, the agent runs a round of
-``sac.updates_per_round`` updates; with SORS the agent starts after the first reward update.
+``agent.updates_per_round`` updates; with SORS the agent starts after the first reward update.
 """
 
 from __future__ import annotations
@@ -40,8 +40,8 @@ from torchrl_sors.trainer.checkpoint import (
     set_rng_state,
     to_device,
 )
-from torchrl_sors.trainer.heap import keep_freed_memory
 from torchrl_sors.trainer.loggers import close_loggers, make_loggers
+from torchrl_sors.trainer.malloc import keep_freed_memory
 
 __all__ = ["Trainer", "NonFiniteError"]
 
@@ -89,7 +89,7 @@ class Trainer:
             cfg, self.env, reward_key=REWARD_SOURCES[cfg.reward.source].key
         )  # before the source: RNG order
         self.reward = make_reward_source(cfg, self.env, self.storage)
-        self.sac_rb = self.reward.agent_buffer(self.storage)  # the agent's batches
+        self.agent_rb = self.reward.agent_buffer(self.storage)  # the agent's batches
         self.env_steps = self.episodes = 0
         self.wall_before = 0.0  # training seconds of earlier sessions of a resumed run
         self._wall_start = time.perf_counter()
@@ -109,7 +109,7 @@ class Trainer:
         self.loggers = make_loggers(cfg, self.run_dir, env_steps=self.env_steps, wandb_id=self.wandb_id)
 
     @property
-    def sac_updates(self) -> int:
+    def agent_updates(self) -> int:
         """The agent's updates so far (SAC's or TD3's)."""
         return self.agent.updates
 
@@ -132,12 +132,12 @@ class Trainer:
             for batch in collector:
                 before, self.env_steps = self.env_steps, self.env_steps + batch.numel()
                 with timeit("replay_extend"), self.reward.write_lock():
-                    self.reward.written(self.sac_rb.extend(batch.reshape(-1).exclude(*NOT_STORED)))
+                    self.reward.written(self.agent_rb.extend(batch.reshape(-1).exclude(*NOT_STORED)))
                 self._record_episodes(batch)
                 if self.env_steps >= cfg.warmup_steps:
                     self._metrics.update(self.reward.update(before, self.env_steps))  # timed inside
                     if self.reward.ready:
-                        with timeit("sac_update"):
+                        with timeit("agent_update"):
                             self._metrics.update(self.agent.update_round(self._agent_sample))
                 collector.update_policy_weights_()
                 self._periodic(before)
@@ -156,13 +156,13 @@ class Trainer:
 
     def _agent_sample(self, batch_size: int):
         """Uniformly drawn transitions with the agent's reward."""
-        return self.reward.sample(self.sac_rb, batch_size)
+        return self.reward.sample(self.agent_rb, batch_size)
 
     def _make_collector(self):
         cfg = self.cfg
         random_warmup = cfg.warmup_policy == "random" and self.env_steps < cfg.warmup_steps
         kwargs = {
-            "frames_per_batch": cfg.sac.update_every,
+            "frames_per_batch": cfg.agent.update_every,
             "total_frames": cfg.total_steps - self.env_steps,
             "init_random_frames": cfg.warmup_steps - self.env_steps if random_warmup else None,
         }
@@ -228,7 +228,7 @@ class Trainer:
             self._train_returns.clear()
         metrics.update(
             {
-                "counters/sac_updates": self.sac_updates,
+                "counters/agent_updates": self.agent_updates,
                 "counters/reward_updates": self.reward_updates,
                 "counters/episodes": self.episodes,
             }
@@ -250,16 +250,16 @@ class Trainer:
         cfg = self.cfg
         state = {
             "env_steps": self.env_steps,
-            "sac_updates": self.sac_updates,
+            "agent_updates": self.agent_updates,
             "reward_updates": self.reward_updates,
             "episodes": self.episodes,
-            "algo": run_label(cfg),
+            "run_label": run_label(cfg),
             "reward_source": cfg.reward.source.value,
-            "agent": cfg.agent.value,
+            "agent": cfg.agent.name.value,
             "env_id": cfg.env.id,
             "wandb_id": self.wandb_id,
             "wall": self._wall(),
-            "replay_buffer": self.sac_rb.state_dict(),
+            "replay_buffer": self.agent_rb.state_dict(),
             "rng": rng_state(),
             "eval_env_rng": env_rng_state(self.eval_env),  # evaluation after a resume as without one
         }
@@ -270,25 +270,27 @@ class Trainer:
     def load_state(self, state: dict) -> None:
         cfg = self.cfg
         # checkpoints of earlier versions name only the algo (a shorthand of a source and the SAC agent)
-        source, agent = ALGOS.get(state.get("algo"), (None, None))
+        label = state.get("run_label", state.get("algo"))
+        source, agent = ALGOS.get(label, (None, None))
         saved = (
             state.get("reward_source", getattr(source, "value", None)),
             state.get("agent", getattr(agent, "value", None)),
         )
-        if (*saved, state.get("env_id")) != (cfg.reward.source.value, cfg.agent.value, cfg.env.id):
+        if (*saved, state.get("env_id")) != (cfg.reward.source.value, cfg.agent.name.value, cfg.env.id):
             raise CheckpointError(
                 f"checkpoint is for reward={saved[0]} agent={saved[1]} env={state.get('env_id')} "
-                f"(algo={state.get('algo')}), not reward={cfg.reward.source.value} agent={cfg.agent.value} "
+                f"({label}), not reward={cfg.reward.source.value} agent={cfg.agent.name.value} "
                 f"env={cfg.env.id}."
             )
         self.env_steps, self.episodes, self.wandb_id = state["env_steps"], state["episodes"], state["wandb_id"]
-        self.agent.updates, self.reward.updates = state["sac_updates"], state["reward_updates"]
+        self.agent.updates = state.get("agent_updates", state.get("sac_updates"))  # earlier: sac_updates
+        self.reward.updates = state["reward_updates"]
         self.wall_before = state.get("wall", 0.0)
         self.agent.load_checkpoint_state(state)
         # Checkpoints load on the CPU; the stored transitions go back to the storage's device.
         rb_state = dict(state["replay_buffer"])
         rb_state["_storage"] = to_device(rb_state["_storage"], self.storage.device)
-        self.sac_rb.load_state_dict(rb_state)
+        self.agent_rb.load_state_dict(rb_state)
         self.reward.load_state_dict(state)
         for index in self.reward.episode_indexes():
             index.drop_open_episodes()  # the envs restart: their unfinished episodes never end

@@ -9,7 +9,7 @@ reward:
   update_every: 500
   steps_per_update: 5
   num_pairs: 4
-sac:
+agent:
   updates_per_round: 5
 env:
   max_episode_steps: 200

@@ -3,13 +3,13 @@ import sys
 
 import pytest
 
-from torchrl_sors.trainer.heap import keep_freed_memory
+from torchrl_sors.trainer.malloc import keep_freed_memory
 
 # A child process allocates, touches and frees a 64 MiB tensor, then reports how much of it is
 # still resident: glibc unmaps it on free by default, and keeps it mapped after keep_freed_memory.
 CHILD = """
 import sys, torch
-from torchrl_sors.trainer.heap import keep_freed_memory
+from torchrl_sors.trainer.malloc import keep_freed_memory
 if sys.argv[1] == "keep":
     assert keep_freed_memory()
 def rss_mib():

@@ -41,7 +41,7 @@ def keep_freed_memory(*, mmap_threshold_mib: int = 256, trim_threshold_mib: int 
     Returns ``False`` without changing anything where the C library has no ``mallopt`` (not glibc).
 
     Examples:
-        >>> from torchrl_sors.trainer.heap import keep_freed_memory
+        >>> from torchrl_sors.trainer.malloc import keep_freed_memory
         >>> keep_freed_memory() in (True, False)
         True
     """

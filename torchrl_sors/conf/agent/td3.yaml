@@ -1,0 +1,2 @@
+# agent=td3: the learner (torchrl_sors.config.Agent). Other agent.* keys (the shared schedule) keep their defaults.
+name: td3
