@@ -24,8 +24,8 @@ example: setup
 train: setup
 	$(PY) -m torchrl_sors.train +env=$(ENV) $(ARGS)
 
-test: setup
-	$(PY) -m pytest
+test: setup  # the suite on every core (pytest-xdist; ~10 min on 2 cores): `pytest FILE` runs one file
+	$(PY) -m pytest -n auto --dist worksteal
 
 lint: setup
 	$(PY) -m ruff check .

@@ -32,21 +32,17 @@ import torch
 from omegaconf import OmegaConf
 
 from torchrl_sors.config import RewardSource, apply_preset
-from torchrl_sors.objectives.ranking import episode_returns
-from torchrl_sors.rewards.diagnostics import kendall_tau, latest_episode_steps
+from torchrl_sors.rewards.diagnostics import latest_episode_steps
+from torchrl_sors.rewards.offline import quality
 from torchrl_sors.saved_config import load_saved
 from torchrl_sors.trainer import Trainer
 from torchrl_sors.trainer.checkpoint import latest_checkpoint
 
 
-def _pearson(x: torch.Tensor, y: torch.Tensor) -> float:
-    return float(torch.corrcoef(torch.stack([x, y]))[0, 1])
-
-
-def _trainer(run_dir: Path, tmp: Path) -> Trainer:
+def restore(run_dir: Path, tmp: Path, *, sors_only: bool = True) -> Trainer:
     """The run's trainer, restored from a copy of its latest checkpoint (the run dir stays untouched)."""
     cfg = apply_preset(OmegaConf.to_object(load_saved(run_dir / "config.yaml")[0]))
-    if cfg.reward.source != RewardSource.sors:
+    if sors_only and cfg.reward.source != RewardSource.sors:
         raise SystemExit(f"{run_dir}: reward source {cfg.reward.source.value}, not sors: no learned reward to align")
     checkpoint = latest_checkpoint(run_dir / "checkpoints")
     if checkpoint is None:
@@ -63,15 +59,10 @@ def alignment(trainer: Trainer, episodes: int) -> dict[str, float]:
     steps, episode_id, n = latest_episode_steps(trainer.reward, trainer.storage, episodes)
     learned = trainer.reward.step_rewards(steps).double()
     true = steps["next", "dense_reward"].reshape(-1).double()
-    learned_ret, true_ret = episode_returns(learned, episode_id, n), episode_returns(true, episode_id, n)
-    length = torch.bincount(episode_id, minlength=n).double()
-    centred = [v - (r / length)[episode_id] for v, r in ((learned, learned_ret), (true, true_ret))]
     return {
         "episodes": n,
         "steps": int(learned.numel()),
-        "tau": kendall_tau(learned_ret, true_ret),
-        "step_r": _pearson(learned, true),
-        "within_r": _pearson(*centred),
+        **quality(learned, true, episode_id),  # tau, step_r, within_r, scale (as the offline benchmark)
         "learned_mean": float(learned.mean()),
         "learned_std": float(learned.std()),
         "true_mean": float(true.mean()),
@@ -91,7 +82,7 @@ def main(argv=None) -> None:
     print("|---|---|---|---|---|---|---|---|---|")
     for run_dir in args.runs:
         with tempfile.TemporaryDirectory() as tmp:
-            trainer = _trainer(run_dir, Path(tmp))
+            trainer = restore(run_dir, Path(tmp))
             a = alignment(trainer, args.episodes)
             trainer.reward.learner.close()
         print(

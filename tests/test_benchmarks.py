@@ -54,7 +54,7 @@ def test_reward_alignment_restores_a_sors_run_and_agrees_with_its_own_diagnostic
     trainer.train()
     OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")  # as train.py writes it
     files = {p: p.stat().st_mtime_ns for p in run_dir.rglob("*")}
-    restored = reward_alignment._trainer(run_dir, tmp_path / "copy")
+    restored = reward_alignment.restore(run_dir, tmp_path / "copy")
     assert restored.env_steps == trainer.env_steps and restored.reward_updates == trainer.reward_updates
     # over the run's own Kendall window, the same tau as the trainer's diagnostic
     a = reward_alignment.alignment(restored, cfg.reward.kendall_episodes)

@@ -45,8 +45,8 @@ def runs(multirun):
 
 
 def test_load_runs_finds_all(multirun, runs):
-    assert sorted((r.env, r.algo, r.seed) for r in runs) == sorted(RUNS)
-    run = next(r for r in runs if (r.env, r.algo, r.seed) == ("hopper", "sors", 0))
+    assert sorted((r.env, r.method, r.seed) for r in runs) == sorted(RUNS)
+    run = next(r for r in runs if (r.env, r.method, r.seed) == ("hopper", "sors", 0))
     np.testing.assert_array_equal(run.steps, [1000, 2000, 3000, 4000])
     np.testing.assert_array_equal(run.returns, [10, 20, 30, 40])  # duplicated step keeps its last value
     assert (run.path / "config.yaml").is_file()
@@ -93,7 +93,7 @@ def test_aggregate_ema(runs):
 def test_table_at_steps(runs):
     text = table(runs, [500, 2000, 4000])
     lines = text.splitlines()
-    assert lines[0] == "| env | algo | 500 | 2000 | 4000 |"
+    assert lines[0] == "| env | method | 500 | 2000 | 4000 |"
     # 4000: the short seed contributes its last evaluation (34 at 3000)
     assert "| hopper | SORS | n/a | 22.0 ± 1.6 (n=3) | 38.7 ± 3.4 (n=3) |" in lines
     assert "| hopper | SAC (delayed reward) | n/a | 3.0 ± 1.0 (n=2) | 5.0 ± 1.0 (n=2) |" in lines
@@ -104,7 +104,7 @@ def test_table_at_steps(runs):
 
 def test_table_default_last_shared_step(runs):
     lines = table(runs).splitlines()
-    assert lines[0] == "| env | algo | last shared step |"
+    assert lines[0] == "| env | method | last shared step |"
     assert "| hopper | SORS | 32.0 ± 1.6 (n=3) @ 3000 |" in lines
     assert "| walker | SORS | 210.0 ± 10.0 (n=2) @ 3000 |" in lines
 
@@ -122,7 +122,7 @@ def test_comparison_puts_the_paper_beside_ours_with_the_sors_over_sac_ratio(runs
 
 def test_per_seed_gives_each_seeds_last_evaluation_at_or_before_each_step(runs):
     lines = per_seed(runs, [500, 2000, 4000]).splitlines()
-    assert lines[0] == "| env | algo | seeds | 500 | 2000 | 4000 |"
+    assert lines[0] == "| env | method | seeds | 500 | 2000 | 4000 |"
     # seed 0 repeats step 2000 (its last value, 20, counts); seed 2 stops at 3000 (34)
     assert "| hopper | SORS | 0 / 1 / 2 | n/a / n/a / n/a | 20 / 22 / 24 | 40 / 42 / 34 |" in lines
     assert "| walker | SORS | 0 / 1 | n/a / n/a | 100 / 120 | 200 / 220 |" in lines

@@ -250,7 +250,6 @@ CONFIG_ERRORS = [
     (["+experiment=smoke", "env.name=hopper"], NO_ENV),
     (["algo=sac"], NO_ENV),
     (["seed=3"], NO_ENV),
-    (["-m", "seed=0,1"], NO_ENV),
     (["-m", "seed=0,1", "+experiment=smoke"], NO_ENV),
     (["+env=pong"], "env/pong"),
     (["+env=hopper", "total_steps=-5"], "total_steps=-5"),

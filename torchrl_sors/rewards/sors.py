@@ -75,6 +75,7 @@ class SORSReward(RewardSource):
         seed: int = 0,
         capacity: int,
         flush_denormal: bool = True,
+        observation_only: bool = False,
         device=None,
     ):
         # The labels order episodes by the same (discounted or not) return as the loss: Eq. (1).
@@ -93,7 +94,10 @@ class SORSReward(RewardSource):
         else:
             self.pairs = TrajectoryGroupSampler(num_groups=rc.num_pairs, group_size=rc.group_size, **common)
         self.pair_rb = TensorDictReplayBuffer(storage=storage, sampler=self.pairs, batch_size=rc.num_pairs)
-        net = RewardEnsemble.from_env(env, preset=rc.arch.value, num_members=rc.num_members).to(device)
+        # observation_only: a state-only r(s) (the offline reward benchmark compares it with r(s, a))
+        net = RewardEnsemble.from_env(
+            env, preset=rc.arch.value, num_members=rc.num_members, observation_only=observation_only
+        ).to(device)
         loss = PreferenceLoss(
             net,
             discount=rc.discount,

@@ -1,0 +1,154 @@
+"""Offline reward benchmark: reward learners compared on the same frozen delayed-MuJoCo episodes.
+
+Usage::
+
+    # the complete episodes a run stored, from its latest checkpoint (float16 observations and actions)
+    python benchmarks/reward_quality.py dataset RUN_DIR --out benchmarks/results/reward_quality/data/hopper_50k.npz
+    # train each setting on 70 % of the episodes, score on the other 30 %; appends to CSV, skipping done rows
+    python benchmarks/reward_quality.py run DATA.npz [DATA.npz ...] --settings fp32,bf16,k100 --seeds 0,1,2,3,4 \\
+        --rounds 3 --csv benchmarks/results/reward_quality/results.csv
+    # markdown tables: mean +- std over seeds (ddof=0), and which metrics leave the fp32 seeds' range
+    python benchmarks/reward_quality.py table benchmarks/results/reward_quality/results.csv
+
+Each setting (``torchrl_sors.rewards.offline.SETTINGS``) is trained with the trainer's own reward
+source, sampler and schedule (``--rounds`` rounds of 100 SGD steps on fresh pairs), then scored on
+the held-out episodes: Kendall tau of episode returns against the true return, per-step and
+within-episode Pearson r with the dense reward, the learned reward's scale (std per step), and the
+wall time of one SGD step (pair draw included; one thread, pin the process with ``taskset -c 1``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import platform
+import tempfile
+from collections import defaultdict
+from pathlib import Path
+
+import torch
+
+from torchrl_sors.rewards.offline import SETTINGS, EpisodeDataset, quality, train_offline
+
+FIELDS = ["env", "data", "setting", "seed", "tau", "step_r", "within_r", "scale", "ms_per_step"]
+METRICS = ["tau", "step_r", "within_r", "scale"]
+
+
+def dataset(args) -> None:
+    from reward_alignment import restore  # benchmarks/reward_alignment.py, beside this script
+
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer = restore(args.run_dir, Path(tmp), sors_only=False)
+        steps = trainer.storage[: len(trainer.storage)]
+        data = EpisodeDataset.from_steps(steps, trainer.cfg.env.name, trainer.cfg.env.id)
+        env_steps = trainer.env_steps
+        trainer.reward.close()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    data.save(args.out)
+    returns = data.dense_returns
+    print(
+        f"{args.out}: {data.num_episodes} complete episodes, {int(data.lengths.sum())} steps of {len(steps)} stored "
+        f"at env step {env_steps}; true return min / median / max {returns.min():.0f} / "
+        f"{returns.median():.0f} / {returns.max():.0f}"
+    )
+
+
+def _done(path: Path) -> set[tuple[str, str, int]]:
+    if not path.is_file():
+        return set()
+    with path.open() as f:
+        return {(r["data"], r["setting"], int(r["seed"])) for r in csv.DictReader(f)}
+
+
+def run(args) -> None:
+    torch.set_num_threads(args.threads)
+    settings = args.settings.split(",")
+    unknown = [s for s in settings if s not in SETTINGS]
+    if unknown:
+        raise SystemExit(f"--settings: unknown {unknown}; choose from {', '.join(SETTINGS)}")
+    seeds = [int(s) for s in args.seeds.split(",")]
+    done = _done(args.csv)
+    new = not args.csv.is_file()
+    args.csv.parent.mkdir(parents=True, exist_ok=True)
+    print(f"# {platform.processor() or platform.machine()}, torch {torch.__version__}, {args.threads} thread(s)")
+    with args.csv.open("a", newline="") as f:
+        writer = csv.DictWriter(f, FIELDS)
+        if new:
+            writer.writeheader()
+        for path in args.data:
+            train, test = EpisodeDataset.load(path).split(args.held_out, seed=0)
+            steps = test.steps()
+            for setting in settings:
+                for seed in seeds:
+                    if (path.stem, setting, seed) in done:
+                        continue
+                    reward, ms = train_offline(
+                        train, setting, seed=seed, rounds=args.rounds, steps_per_round=args.steps_per_round
+                    )
+                    with torch.no_grad():
+                        learned = reward.step_rewards(steps)
+                    reward.close()
+                    row = {
+                        "env": train.env_name,
+                        "data": path.stem,
+                        "setting": setting,
+                        "seed": seed,
+                        "ms_per_step": ms,
+                    }
+                    row.update(quality(learned, test.dense_reward, test.episode_id))
+                    writer.writerow({k: f"{v:.4f}" if isinstance(v, float) else v for k, v in row.items()})
+                    f.flush()  # a stopped sweep keeps every finished row
+                    print(
+                        " ".join(f"{k}={row[k]:.3f}" if isinstance(row[k], float) else f"{k}={row[k]}" for k in FIELDS)
+                    )
+
+
+def table(args) -> None:
+    rows = defaultdict(lambda: defaultdict(list))  # data -> setting -> rows
+    with args.csv.open() as f:
+        for r in csv.DictReader(f):
+            rows[r["data"]][r["setting"]].append({k: float(r[k]) for k in [*METRICS, "ms_per_step"]})
+    for data, by_setting in rows.items():
+        base = by_setting.get("fp32", [])
+        lo = {m: min(r[m] for r in base) for m in METRICS} if base else {}
+        hi = {m: max(r[m] for r in base) for m in METRICS} if base else {}
+        print(f"\n**{data}** (held-out episodes; mean +- std over seeds, ddof=0)\n")
+        header = ["setting", "seeds", "Kendall tau", "step r", "within-episode r", "scale", "ms / SGD step"]
+        print("| " + " | ".join([*header, "outside fp32's range"]) + " |")
+        print("|---|---|---|---|---|---|---|---|")
+        for setting in [s for s in SETTINGS if s in by_setting]:
+            group = by_setting[setting]
+            cells = []
+            for m in [*METRICS, "ms_per_step"]:
+                v = torch.tensor([r[m] for r in group], dtype=torch.float64)
+                cells.append(
+                    f"{v.mean():.3f} +- {v.std(unbiased=False):.3f}" if m != "ms_per_step" else f"{v.mean():.0f}"
+                )
+            outside = [m for m in METRICS if lo and not lo[m] <= sum(r[m] for r in group) / len(group) <= hi[m]]
+            flag = "(the reference)" if setting == "fp32" else (", ".join(outside) or "none")
+            print(f"| {setting} | {len(group)} | " + " | ".join(cells) + f" | {flag} |")
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("dataset", help="a run's stored complete episodes, from its latest checkpoint")
+    p.add_argument("run_dir", type=Path)
+    p.add_argument("--out", type=Path, required=True)
+    p = sub.add_parser("run", help="train and score settings x seeds on datasets, appending to --csv")
+    p.add_argument("data", type=Path, nargs="+")
+    p.add_argument("--settings", default=",".join(SETTINGS))
+    p.add_argument("--seeds", default="0,1,2,3,4")
+    p.add_argument("--rounds", type=int, default=3, help="reward rounds (default 3)")
+    p.add_argument("--steps-per-round", type=int, default=100, help="SGD steps per round (default 100, the paper's)")
+    p.add_argument("--held-out", type=float, default=0.3)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--csv", type=Path, required=True)
+    p = sub.add_parser("table", help="markdown tables of a results CSV")
+    p.add_argument("csv", type=Path)
+    args = parser.parse_args(argv)
+    {"dataset": dataset, "run": run, "table": table}[args.command](args)
+
+
+if __name__ == "__main__":
+    main()
