@@ -5,10 +5,11 @@ Usage::
     # the complete episodes a run stored, from its latest checkpoint (float16 observations and actions)
     python benchmarks/reward_quality.py dataset RUN_DIR --out benchmarks/results/reward_quality/data/hopper_50k.npz
     # train each setting on 70 % of the episodes, score on the other 30 %; appends to CSV, skipping done rows
+    # (one CSV per dataset: runs on two cores write two files)
     python benchmarks/reward_quality.py run DATA.npz [DATA.npz ...] --settings fp32,bf16,k100 --seeds 0,1,2,3,4 \\
-        --rounds 3 --csv benchmarks/results/reward_quality/results.csv
+        --rounds 3 --csv benchmarks/results/reward_quality/hopper_50k.csv
     # markdown tables: mean +- std over seeds (ddof=0), and which metrics leave the fp32 seeds' range
-    python benchmarks/reward_quality.py table benchmarks/results/reward_quality/results.csv
+    python benchmarks/reward_quality.py table benchmarks/results/reward_quality/*.csv
 
 Each setting (``torchrl_sors.rewards.offline.SETTINGS``) is trained with the trainer's own reward
 source, sampler and schedule (``--rounds`` rounds of 100 SGD steps on fresh pairs), then scored on
@@ -53,6 +54,18 @@ def dataset(args) -> None:
     )
 
 
+def _cpu() -> str:
+    """The CPU model and its bf16 / AMX flags (``/proc/cpuinfo``), for the record of every figure."""
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return platform.processor() or platform.machine()
+    model = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")), "?")
+    flags = next((line.split(":", 1)[1].split() for line in info.splitlines() if line.startswith("flags")), [])
+    wanted = [f for f in flags if f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")]
+    return f"{model} ({' '.join(wanted) or 'no avx2'})"
+
+
 def _done(path: Path) -> set[tuple[str, str, int]]:
     if not path.is_file():
         return set()
@@ -70,7 +83,7 @@ def run(args) -> None:
     done = _done(args.csv)
     new = not args.csv.is_file()
     args.csv.parent.mkdir(parents=True, exist_ok=True)
-    print(f"# {platform.processor() or platform.machine()}, torch {torch.__version__}, {args.threads} thread(s)")
+    print(f"# {_cpu()}, torch {torch.__version__}, {args.threads} thread(s)")
     with args.csv.open("a", newline="") as f:
         writer = csv.DictWriter(f, FIELDS)
         if new:
@@ -105,9 +118,10 @@ def run(args) -> None:
 
 def table(args) -> None:
     rows = defaultdict(lambda: defaultdict(list))  # data -> setting -> rows
-    with args.csv.open() as f:
-        for r in csv.DictReader(f):
-            rows[r["data"]][r["setting"]].append({k: float(r[k]) for k in [*METRICS, "ms_per_step"]})
+    for path in args.csv:
+        with path.open() as f:
+            for r in csv.DictReader(f):
+                rows[r["data"]][r["setting"]].append({k: float(r[k]) for k in [*METRICS, "ms_per_step"]})
     for data, by_setting in rows.items():
         base = by_setting.get("fp32", [])
         lo = {m: min(r[m] for r in base) for m in METRICS} if base else {}
@@ -144,8 +158,8 @@ def main(argv=None) -> None:
     p.add_argument("--held-out", type=float, default=0.3)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--csv", type=Path, required=True)
-    p = sub.add_parser("table", help="markdown tables of a results CSV")
-    p.add_argument("csv", type=Path)
+    p = sub.add_parser("table", help="markdown tables of results CSVs")
+    p.add_argument("csv", type=Path, nargs="+")
     args = parser.parse_args(argv)
     {"dataset": dataset, "run": run, "table": table}[args.command](args)
 
