@@ -6,6 +6,7 @@ ENV ?= hopper
 ARGS ?=
 
 .PHONY: setup train test lint format example reproduce-hopper reproduce-hopper-toolkit reproduce-walker2d reproduce-halfcheetah
+.PHONY: reproduce-halfcheetah-k
 
 HOPPER_100K := benchmarks/results/hopper_100k
 
@@ -64,6 +65,17 @@ reproduce-hopper-toolkit: setup
 # checkpoints each 10k steps: rerunning the target resumes unfinished runs where they stopped.
 # Walker2d took 1.6 h on the 2-core machine, two runs at a time (SORS 21-50 min a run, SAC 11-12);
 # HalfCheetah took 2.3 h: SORS about 1 h a run (1000-step episodes: 80,000 rows per reward step), SAC 12-13 min.
+# SORS on HalfCheetah with each return from K random steps of the episode (reward.steps_per_episode=K),
+# seeds 0-2 at 200k beside the committed whole-episode runs; the plot shows both (sors_kK a line of its own).
+K ?= 100
+reproduce-halfcheetah-k: setup
+	$(PY) -m torchrl_sors.train -m seed=0,1,2 algo=sors +env=halfcheetah total_steps=200000 num_threads=1 \
+		reward.steps_per_episode=$(K) checkpoint_interval=10000 logger.wandb=disabled logger.progress=false \
+		hydra.sweep.dir=benchmarks/results/halfcheetah_200k/runs_k$(K) 'hydra.sweep.subdir=$${sors_run_name:_}'
+	$(PY) -m torchrl_sors.plot benchmarks/results/halfcheetah_200k/runs benchmarks/results/halfcheetah_200k/runs_k$(K) \
+		--ema 0.6 --steps 50000,100000,150000,200000 --paper --details \
+		--out benchmarks/results/halfcheetah_200k/figure_k$(K).png --table benchmarks/results/halfcheetah_200k/table_k$(K).md
+
 reproduce-walker2d reproduce-halfcheetah: reproduce-%: setup
 	$(PY) -m torchrl_sors.train -m seed=0,1,2 algo=sors,sac,sac_dense +env=$* total_steps=200000 num_threads=1 \
 		checkpoint_interval=10000 logger.wandb=disabled logger.progress=false hydra.sweep.dir=benchmarks/results/$*_200k/runs \

@@ -225,3 +225,11 @@ def test_issue19_item11_details_show_rrd_runs_kendall_tau_and_learned_scale(tmp_
         _scalars(run_dir, name, values)
     lines = diagnostics(load_runs([tmp_path])).splitlines()
     assert lines[2:] == ["| hopper | RRD + SAC | 0 | 2.0 | - | 0.300 (0.100) | 0.500 / 0.250 |"]
+
+
+def test_runs_with_step_subsets_are_a_line_of_their_own(tmp_path):
+    write_run(tmp_path / "full", "halfcheetah", "sors", 0, [(1000, 1.0)])
+    write_run(tmp_path / "k100", "halfcheetah", "sors", 0, [(1000, 2.0)])
+    with (tmp_path / "k100" / "config.yaml").open("a") as f:
+        f.write("reward:\n  steps_per_episode: 100\n")
+    assert sorted(r.method for r in load_runs([tmp_path])) == ["sors", "sors_k100"]

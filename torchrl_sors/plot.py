@@ -94,6 +94,9 @@ def load_runs(paths) -> list[Run]:
         if None in meta.values():
             raise ValueError(f"{d / 'config.yaml'} lacks one of env.name, seed: {meta}")
         meta["method"] = run_label(cfg)  # the shorthand (sors, sac, sac_dense) or SOURCE_AGENT
+        subset = OmegaConf.select(cfg, "reward.steps_per_episode", default=None)
+        if subset is not None:  # returns from K random steps: a line of its own (sors_k100)
+            meta["method"] += f"_k{subset}"
         steps, returns = _read_csv(d / CSV)
         if len(steps) == 0:
             warnings.warn(f"skipping {d}: no evaluations in {CSV} yet", stacklevel=2)
