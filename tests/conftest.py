@@ -1,5 +1,4 @@
 import functools
-import os
 
 import pytest
 import torch
@@ -9,20 +8,6 @@ from torchrl.envs import Compose, DoubleToFloat, GymEnv, RewardSum, SerialEnv, S
 from torchrl_sors import DelayedReward
 
 torch.set_num_threads(1)
-
-
-def _pin_xdist_worker() -> None:
-    """Under ``pytest -n N`` (``make test``), each worker and the runs it starts keep to one core of
-    their own: the CLI's runs default to one thread per core they may use, and N workers each
-    starting 2-thread runs on N cores would contend for them."""
-    worker, count = os.environ.get("PYTEST_XDIST_WORKER"), int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0"))
-    if worker and hasattr(os, "sched_setaffinity"):
-        cores = sorted(os.sched_getaffinity(0))
-        if 1 < count <= len(cores):
-            os.sched_setaffinity(0, {cores[int(worker.removeprefix("gw")) % len(cores)]})
-
-
-_pin_xdist_worker()
 
 
 def make_hopper(max_steps: int | None = None, delay: int | None = 20):
