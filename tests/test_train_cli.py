@@ -251,6 +251,7 @@ CONFIG_ERRORS = [
     (["algo=sac"], NO_ENV),
     (["seed=3"], NO_ENV),
     (["-m", "seed=0,1", "+experiment=smoke"], NO_ENV),
+    (["+env=hopper", "sac.batch_size=64"], "sac.batch_size is now agent.batch_size"),  # a key that moved
     (["+env=pong"], "env/pong"),
     (["+env=hopper", "total_steps=-5"], "total_steps=-5"),
     (["+env=hopper", "agent.batch_size=0"], "batch_size=0"),

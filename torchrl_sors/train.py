@@ -35,7 +35,7 @@ from torchrl_sors.config import (
     register_configs,
     run_label,
 )
-from torchrl_sors.saved_config import load_saved
+from torchrl_sors.saved_config import MOVED, load_saved
 from torchrl_sors.trainer.checkpoint import CheckpointError, latest_checkpoint
 
 CONF_DIR = str(Path(__file__).resolve().parent / "conf")  # shipped in the wheel (package data)
@@ -243,5 +243,15 @@ def main(cfg: DictConfig) -> None:
     return metrics.get("eval/true_return")
 
 
+def refuse_moved_keys(argv: list[str]) -> None:
+    """Refuses, by name, an override of a key that has moved (``sac.batch_size`` is ``agent.batch_size``):
+    Hydra would only say that ``SACConfig`` has no such key."""
+    for arg in argv:
+        key = arg.lstrip("+~").split("=", 1)[0]
+        if key in MOVED:
+            _fail(f"{key} is now {MOVED[key]} (the update schedule SAC and TD3 share); write {MOVED[key]}=...")
+
+
 if __name__ == "__main__":
+    refuse_moved_keys(sys.argv[1:])
     main()
