@@ -229,7 +229,7 @@ def test_issue19_item8_bad_settings_are_refused_naming_the_field(given, message)
 
 
 def test_issue19_item8_a_missing_cuda_device_and_a_bad_seed_stop_the_cli_at_start_up(tmp_path):
-    from torchrl_sors.config import check_device_available
+    from torchrl_sors.trainer.runtime import check_device_available
 
     with pytest.raises(ValueError, match=re.escape("device='cuda:7', but ")):
         check_device_available("cuda:7")

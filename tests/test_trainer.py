@@ -129,14 +129,14 @@ def test_concurrent_reward_rounds_keep_the_schedule_one_round_stale(tmp_path):
 
 
 def test_default_threads_share_the_cores_between_jobs_and_training_threads(monkeypatch):
-    from torchrl_sors import config
+    from torchrl_sors.trainer import runtime
 
-    monkeypatch.setattr(config.os, "sched_getaffinity", lambda pid: set(range(8)))
+    monkeypatch.setattr(runtime.os, "sched_getaffinity", lambda pid: set(range(8)))
     cfg = tiny_config(num_threads=None)
     assert cfg.num_threads is None
-    assert [config.default_threads(cfg, jobs=j) for j in (1, 2, 3, -1, -2)] == [8, 4, 2, 1, 1]
+    assert [runtime.default_threads(cfg, jobs=j) for j in (1, 2, 3, -1, -2)] == [8, 4, 2, 1, 1]
     cfg.reward.concurrent = True
-    assert config.default_threads(cfg) == 4 and config.default_threads(cfg, jobs=8) == 1
+    assert runtime.default_threads(cfg) == 4 and runtime.default_threads(cfg, jobs=8) == 1
     with pytest.raises(ValueError, match="num_threads"):
         tiny_config(num_threads=0)
 

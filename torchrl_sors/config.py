@@ -8,7 +8,6 @@ Hydra/OmegaConf check types when the config is composed (``algo=ppo`` is refused
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass, field
 from enum import Enum
 
@@ -20,7 +19,7 @@ from torchrl_sors.objectives.preference_loss import KERNELS
 
 __all__ = ["Algo", "Agent", "AgentConfig", "RewardSource", "TD3Config", "run_label", "Preset", "EnvConfig"]
 __all__ += ["SACConfig"]
-__all__ += ["RewardConfig", "LoggerConfig", "TrainConfig", "apply_preset", "check_device_available"]
+__all__ += ["RewardConfig", "LoggerConfig", "TrainConfig", "apply_preset"]
 
 
 class Algo(str, Enum):
@@ -310,18 +309,6 @@ def _check_device(device: str) -> None:
         raise ValueError(f"config: device={device!r}; expected cpu or cuda[:N].")
 
 
-def check_device_available(device: str) -> None:
-    """Refuses a CUDA ``device`` this machine lacks, when a run starts (a saved config stays loadable)."""
-    kind, _, index = device.partition(":")
-    if kind == "cuda":
-        import torch
-
-        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
-        if int(index or 0) >= count:
-            where = f"this machine has {count} CUDA device(s)" if count else "CUDA is not available here"
-            raise ValueError(f"config: device={device!r}, but {where}; use device=cpu.")
-
-
 def _resolve_algo(cfg: TrainConfig) -> None:
     """Fills ``reward.source`` and ``agent.name`` from ``algo`` (or ``algo`` from them, where a shorthand
     names the pair); refuses an ``algo`` that contradicts an explicit ``reward=`` or ``agent=``."""
@@ -399,20 +386,3 @@ def apply_preset(cfg: TrainConfig) -> TrainConfig:
 
 def register_configs() -> None:
     ConfigStore.instance().store(name="train_schema", node=TrainConfig)
-
-
-def available_cores() -> int:
-    """The cores this process may run on (its affinity mask where the OS has one)."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-
-
-def default_threads(cfg: TrainConfig, *, jobs: int = 1) -> int:
-    """Intra-op threads when ``num_threads`` is None: the cores this process may use, shared by
-    ``jobs`` parallel runs and, with ``reward.concurrent``, by the two training threads."""
-    cores = available_cores()
-    if jobs < 0:  # joblib's convention: -1 all cores, -2 all but one, ...
-        jobs = max(1, cores + 1 + jobs)
-    threads = max(1, cores // max(1, jobs))
-    if cfg.reward.source == RewardSource.sors and cfg.reward.concurrent:
-        threads = max(1, threads // 2)
-    return threads

@@ -26,17 +26,10 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
-from torchrl_sors.config import (
-    TrainConfig,
-    apply_preset,
-    available_cores,
-    check_device_available,
-    default_threads,
-    register_configs,
-    run_label,
-)
+from torchrl_sors.config import TrainConfig, apply_preset, register_configs, run_label
 from torchrl_sors.saved_config import MOVED, load_saved
 from torchrl_sors.trainer.checkpoint import CheckpointError, latest_checkpoint
+from torchrl_sors.trainer.runtime import available_cores, check_device_available, default_threads
 
 CONF_DIR = str(Path(__file__).resolve().parent / "conf")  # shipped in the wheel (package data)
 ENV_CHOICES = sorted(p.stem for p in (Path(CONF_DIR) / "env").glob("*.yaml"))

@@ -24,7 +24,7 @@ from torchrl.envs import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
 from torchrl_sors.agents import make_agent
-from torchrl_sors.config import ALGOS, TrainConfig, check_device_available, default_threads, run_label
+from torchrl_sors.config import ALGOS, TrainConfig, run_label
 from torchrl_sors.envs import make_env
 from torchrl_sors.envs.lean_collector import LeanCollector
 from torchrl_sors.envs.lean_collector import unsupported as lean_unsupported
@@ -42,6 +42,7 @@ from torchrl_sors.trainer.checkpoint import (
 )
 from torchrl_sors.trainer.loggers import close_loggers, make_loggers
 from torchrl_sors.trainer.malloc import keep_freed_memory
+from torchrl_sors.trainer.runtime import check_device_available, default_threads
 
 __all__ = ["Trainer", "NonFiniteError"]
 
