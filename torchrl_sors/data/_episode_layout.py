@@ -122,3 +122,27 @@ def _subset_steps(
     chosen = order[keep].sort().values
     episode_id = owner[chosen]
     return episode_id, chosen - start[episode_id], size
+
+
+def _check_steps_per_episode(owner: str, steps: int | None, discount: float) -> int | None:
+    if steps is None:
+        return None
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"{owner}: steps_per_episode={steps!r} must be a positive integer or None.")
+    if discount != 1.0:
+        raise ValueError(
+            f"{owner}: steps_per_episode={steps} scales a subset's reward sum to the whole episode's, "
+            f"which is the return only without discounting; got discount={discount} (use discount=1.0)."
+        )
+    return steps
+
+
+def _episode_steps(index, episodes: torch.Tensor, lengths: torch.Tensor, gen) -> tuple:
+    """``(rows, episode_id, return_scale)`` of the steps of the stored episodes at ``episodes``:
+    all steps (scale ``None``), or ``index.steps_per_episode`` random ones of each, scaled by ``T / |I|``."""
+    if index.steps_per_episode is None:
+        return (*index.episode_steps(episodes), None)
+    length = lengths[episodes]
+    episode_id, step, size = _subset_steps(length, index.steps_per_episode, gen, gen.device if gen else "cpu")
+    rows = index.step_rows(episodes[episode_id], step)
+    return rows, episode_id, (length / size)[episode_id].float()

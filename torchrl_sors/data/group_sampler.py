@@ -7,8 +7,8 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data.replay_buffers import Storage
 
+from torchrl_sors.data._episode_layout import _check_steps_per_episode, _episode_steps
 from torchrl_sors.data.episode_index import EpisodeIndex
-from torchrl_sors.data.pair_sampler import _check_steps_per_episode, _episode_steps
 
 __all__ = ["TrajectoryGroupSampler"]
 

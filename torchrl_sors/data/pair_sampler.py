@@ -8,7 +8,7 @@ from tensordict.utils import NestedKey
 from torchrl.data.replay_buffers import Storage
 
 from torchrl_sors.data import episode_index as episode_index
-from torchrl_sors.data._episode_layout import _subset_steps
+from torchrl_sors.data._episode_layout import _check_steps_per_episode, _episode_steps
 from torchrl_sors.data.episode_index import EpisodeIndex
 
 __all__ = ["TrajectoryPairSampler"]
@@ -21,30 +21,6 @@ def _read(storage: Storage, index: torch.Tensor, keys: list) -> TensorDictBase:
     which wraps it here, e.g. to count the rows its bookkeeping reads, keeps working.
     """
     return episode_index._read(storage, index, keys, "TrajectoryPairSampler")
-
-
-def _check_steps_per_episode(owner: str, steps: int | None, discount: float) -> int | None:
-    if steps is None:
-        return None
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-        raise ValueError(f"{owner}: steps_per_episode={steps!r} must be a positive integer or None.")
-    if discount != 1.0:
-        raise ValueError(
-            f"{owner}: steps_per_episode={steps} scales a subset's reward sum to the whole episode's, "
-            f"which is the return only without discounting; got discount={discount} (use discount=1.0)."
-        )
-    return steps
-
-
-def _episode_steps(index: EpisodeIndex, episodes: torch.Tensor, lengths: torch.Tensor, gen) -> tuple:
-    """``(rows, episode_id, return_scale)`` of the steps of the stored episodes at ``episodes``:
-    all steps (scale ``None``), or ``index.steps_per_episode`` random ones of each, scaled by ``T / |I|``."""
-    if index.steps_per_episode is None:
-        return (*index.episode_steps(episodes), None)
-    length = lengths[episodes]
-    episode_id, step, size = _subset_steps(length, index.steps_per_episode, gen, gen.device if gen else "cpu")
-    rows = index.step_rows(episodes[episode_id], step)
-    return rows, episode_id, (length / size)[episode_id].float()
 
 
 class TrajectoryPairSampler(EpisodeIndex):
