@@ -1,4 +1,5 @@
 import functools
+import os
 
 import pytest
 import torch
@@ -8,6 +9,11 @@ from torchrl.envs import Compose, DoubleToFloat, GymEnv, RewardSum, SerialEnv, S
 from torchrl_sors import DelayedReward
 
 torch.set_num_threads(1)
+# Under pytest-xdist each worker's CLI runs get that worker's share of the cores (the trainer's
+# default_threads reads OMP_NUM_THREADS): without it every run takes all of them, oversubscribed.
+_workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+if _workers > 1:
+    os.environ.setdefault("OMP_NUM_THREADS", str(max(1, len(os.sched_getaffinity(0)) // _workers)))
 
 
 def make_hopper(max_steps: int | None = None, delay: int | None = 20):

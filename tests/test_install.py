@@ -64,3 +64,20 @@ def test_issue19_item1_wheel_carries_the_configs_and_its_cli_runs_from_another_d
     assert out.returncode == 0, out.stderr[-3000:]
     assert "done: 1000 env steps" in out.stdout
     assert (run_dir / "checkpoints" / "latest").read_text() == "step_000001000"
+
+
+def test_a_bad_config_is_refused_before_torch_loads_and_every_public_name_imports():
+    """``import torchrl_sors`` is lazy (PEP 562): the CLI validates a config, and refuses a bad one,
+    without loading torch and torchrl (~4 s); each public name still imports from the package."""
+    probe = (
+        "import runpy, sys\n"
+        "sys.argv = ['train', '+env=hopper', 'seed=-1']\n"
+        "try:\n    runpy.run_module('torchrl_sors.train', run_name='__main__')\n"
+        "except SystemExit as e:\n    print('exit', e.code, 'torch' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert "seed=-1 is invalid" in out.stderr
+    assert out.stdout.split() == ["exit", "2", "False"], out.stdout + out.stderr
+    names = "import torchrl_sors as t; print(all(n in dir(t) and getattr(t, n) is not None for n in t.__all__))"
+    out = subprocess.run([sys.executable, "-c", names], capture_output=True, text=True, timeout=120)
+    assert out.stdout.strip() == "True", out.stderr

@@ -275,8 +275,9 @@ def test_joblib_multirun_and_plot(tmp_path):
     train("-m", "seed=0,1", *SMOKE, "logger.wandb=disabled", f"hydra.sweep.dir={sweep}", cwd=tmp_path, timeout=400)
     runs = sorted(p.name for p in sweep.iterdir() if (p / "checkpoints" / "latest").exists())
     assert runs == ["0_hopper_sors_seed0", "1_hopper_sors_seed1"]
-    saved = OmegaConf.load(sweep / runs[0] / "config.yaml")  # n_jobs=2: each job gets half the cores
-    assert saved.num_threads == max(1, len(os.sched_getaffinity(0)) // 2)
+    saved = OmegaConf.load(sweep / runs[0] / "config.yaml")  # n_jobs=2: each job gets half the cores,
+    omp = os.environ.get("OMP_NUM_THREADS")  # or what OMP_NUM_THREADS gives (conftest sets it under xdist)
+    assert saved.num_threads == (int(omp) if omp else max(1, len(os.sched_getaffinity(0)) // 2))
     out = subprocess.run(
         [sys.executable, "-m", "torchrl_sors.plot", str(sweep), "--out", str(tmp_path / "fig.png")],
         capture_output=True,

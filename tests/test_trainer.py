@@ -132,11 +132,22 @@ def test_default_threads_share_the_cores_between_jobs_and_training_threads(monke
     from torchrl_sors.trainer import runtime
 
     monkeypatch.setattr(runtime.os, "sched_getaffinity", lambda pid: set(range(8)))
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     cfg = tiny_config(num_threads=None)
     assert cfg.num_threads is None
     assert [runtime.default_threads(cfg, jobs=j) for j in (1, 2, 3, -1, -2)] == [8, 4, 2, 1, 1]
     cfg.reward.concurrent = True
     assert runtime.default_threads(cfg) == 4 and runtime.default_threads(cfg, jobs=8) == 1
+    # OMP_NUM_THREADS is a per-process count (joblib's loky workers get cores // n_jobs in it): taken
+    # as it is, at most the cores here, halved only for the two training threads
+    cfg.reward.concurrent = False
+    for given, threads in (("3", 3), ("2,1", 2), ("64", 8)):
+        monkeypatch.setenv("OMP_NUM_THREADS", given)
+        assert runtime.default_threads(cfg, jobs=2) == threads
+    for bad in ("0", "four"):
+        monkeypatch.setenv("OMP_NUM_THREADS", bad)
+        with pytest.raises(ValueError, match=f"OMP_NUM_THREADS='{bad}'; expected a positive integer"):
+            runtime.default_threads(cfg)
     with pytest.raises(ValueError, match="num_threads"):
         tiny_config(num_threads=0)
 
@@ -144,6 +155,10 @@ def test_default_threads_share_the_cores_between_jobs_and_training_threads(monke
 def test_reward_kernel_is_validated_and_reaches_the_loss(tmp_path):
     with pytest.raises(ValueError, match="reward.kernel='triton'; expected one of auto, onednn, autograd"):
         RewardConfig(kernel="triton")
+    from torchrl_sors import config
+    from torchrl_sors.modules import step_rewards
+
+    assert config.KERNELS == step_rewards.KERNELS  # config's torch-free copy of the choices
     cfg = tiny_config()
     cfg.reward.kernel = "autograd"
     trainer = Trainer(cfg, tmp_path)

@@ -14,9 +14,6 @@ from enum import Enum
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from torchrl_sors.modules.onednn_kernel import native_bf16_matmul, onednn_available
-from torchrl_sors.objectives.preference_loss import KERNELS
-
 __all__ = ["Algo", "Agent", "AgentConfig", "RewardSource", "TD3Config", "run_label", "Preset", "EnvConfig"]
 __all__ += ["SACConfig"]
 __all__ += ["RewardConfig", "LoggerConfig", "TrainConfig", "apply_preset"]
@@ -26,6 +23,11 @@ class Algo(str, Enum):
     sors = "sors"  # SAC on the learned reward r_theta
     sac = "sac"  # SAC on the delayed env reward
     sac_dense = "sac_dense"  # SAC on the true dense reward (the oracle line of the paper)
+
+
+# modules.step_rewards.KERNELS, repeated so that the CLI validates a config before torch loads
+# (tests/test_trainer.py checks that the two agree)
+KERNELS = ("auto", "onednn", "autograd")
 
 
 class RewardSource(str, Enum):
@@ -379,6 +381,8 @@ def apply_preset(cfg: TrainConfig) -> TrainConfig:
     if cfg.buffer_size is None:
         cfg.buffer_size = cfg.total_steps
     if cfg.reward.precision == "auto":  # recorded resolved in the run's config.yaml
+        from torchrl_sors.modules.onednn_kernel import native_bf16_matmul, onednn_available
+
         native = cfg.device == "cpu" and native_bf16_matmul()
         cfg.reward.precision = "bf16" if native and onednn_available("bf16") else "fp32"
     return cfg

@@ -28,7 +28,6 @@ from omegaconf import DictConfig, OmegaConf
 
 from torchrl_sors.config import TrainConfig, apply_preset, register_configs, run_label
 from torchrl_sors.saved_config import MOVED, load_saved
-from torchrl_sors.trainer.checkpoint import CheckpointError, latest_checkpoint
 from torchrl_sors.trainer.runtime import available_cores, check_device_available, default_threads
 
 CONF_DIR = str(Path(__file__).resolve().parent / "conf")  # shipped in the wheel (package data)
@@ -203,9 +202,11 @@ def _parallel_jobs(hydra_cfg: DictConfig) -> int:
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
 def main(cfg: DictConfig) -> None:
-    from torchrl_sors.trainer import NonFiniteError, Trainer
-
     train_cfg, run_dir = resolve_config(cfg)
+    # torch and torchrl load here, once the config is known to be good: a bad one is refused in ~1 s
+    from torchrl_sors.trainer import NonFiniteError, Trainer
+    from torchrl_sors.trainer.checkpoint import CheckpointError, latest_checkpoint
+
     run_dir.mkdir(parents=True, exist_ok=True)
     try:
         trainer = Trainer(train_cfg, run_dir)
