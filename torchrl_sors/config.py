@@ -256,7 +256,7 @@ class TrainConfig:
     eval_episodes: int = 5
     checkpoint_interval: int = 50_000
     device: str = "cpu"
-    num_threads: int | None = None  # None: this process's cores / joblib n_jobs (halved with reward.concurrent)
+    num_threads: int | None = None  # None: OMP_NUM_THREADS, else cores / joblib n_jobs (halved: reward.concurrent)
     # How the plain loop collects: lean (LeanCollector: the same batches as TorchRL's Collector, bit
     # for bit, ~3x cheaper per step; one CPU env only), torchrl (Collector), auto (lean where it can)
     collection: str = "auto"
