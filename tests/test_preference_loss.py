@@ -140,16 +140,22 @@ def _predicted_returns(net, steps, episode_id):
 MARGIN = 0.08
 
 
+@pytest.fixture(scope="module")
+def ranking_buffers():
+    """Train pairs (6000 random-policy Hopper steps, 4 members) and held-out episodes (3000 steps),
+    collected once for both precisions (about 13 s of collection)."""
+    return _pair_buffer(6000, 0, num_pairs=10, num_members=4), _pair_buffer(3000, 1, num_pairs=1)
+
+
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
-def test_learns_to_rank_held_out_hopper_episodes(precision):
+def test_learns_to_rank_held_out_hopper_episodes(precision, ranking_buffers):
     """300 SGD steps on random-policy Hopper pairs order held-out episodes better than their length.
 
     The return of a random-policy Hopper episode is mostly its alive bonus, so ordering by length
     already gets ~85 % of the pairs right here; the net must learn what the steps contain.
     """
+    (train_sampler, train_rb), (test_sampler, test_rb) = ranking_buffers
     torch.manual_seed(0)
-    train_sampler, train_rb = _pair_buffer(6000, 0, num_pairs=10, num_members=4)
-    test_sampler, test_rb = _pair_buffer(3000, 1, num_pairs=1)
     assert train_sampler.num_episodes > 50 and test_sampler.num_episodes > 50
     # every pair of the held-out episodes (~9000), not a random draw of them
     index, episode_id, returns = test_sampler.latest_episodes(test_sampler.num_episodes)
