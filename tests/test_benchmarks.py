@@ -90,3 +90,9 @@ def test_reward_alignment_restores_a_sors_run_and_agrees_with_its_own_diagnostic
         [sys.executable, str(BENCH / "reward_alignment.py"), str(sac_dir)], capture_output=True, text=True
     )
     assert fail.returncode != 0 and "not sors" in fail.stderr
+
+
+def test_agent_update_benchmark_times_td3_compiled_against_torchrls_eager_loss():
+    out = run("agent_update.py", "--agent", "td3", "--updates", "6")
+    assert "td3 compile (first calls)" in out and "td3 compiled:" in out and "td3 eager:" in out
+    assert "td3 ratio eager / compiled" in out

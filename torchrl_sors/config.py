@@ -139,9 +139,15 @@ class TD3Config:
     policy_noise: float = 0.2  # std of the target policy smoothing noise, in half-ranges (as the TD3 paper's code)
     noise_clip: float = 0.5  # that noise is clipped at +-noise_clip half-ranges
     policy_delay: int = 2  # Q-updates per actor (and target) update
+    # compiled: the Q-update and the delayed actor update (with its Polyak step), each one
+    # torch.compile'd program, a round's batches drawn at once; torchrl: TD3Loss itself, eager.
+    # Both compute the same updates (to float summation order).
+    impl: str = "compiled"
 
     def __post_init__(self):
         _finite(self)
+        if self.impl not in ("compiled", "torchrl"):
+            raise ValueError(f"config: td3.impl={self.impl!r}; expected compiled or torchrl.")
         _positive(self, "actor_lr", "qvalue_lr", "policy_delay")
         _positive(self, "exploration_noise", "policy_noise", "noise_clip", allow_zero=True)
 

@@ -28,7 +28,8 @@ def load_saved(path) -> tuple[DictConfig, list[str]]:
     """A run's saved ``config.yaml`` merged into the schema, and a note per removed option it set.
 
     Removed options are dropped; ``sac.impl=fused`` becomes ``compiled`` (the same losses, to float
-    summation order) and ``reward.kernel=chunked`` becomes ``auto``. Renamed keys (``MOVED``; the
+    summation order) and ``reward.kernel=chunked`` becomes ``auto``; a run from before ``td3.impl``
+    goes on with TD3's eager update (``torchrl``), the one it ran with. Renamed keys (``MOVED``; the
     agent's name, once ``agent: sac``, is ``agent.name``) load under their new names."""
     saved = OmegaConf.load(path)
     notes = []
@@ -47,6 +48,8 @@ def load_saved(path) -> tuple[DictConfig, list[str]]:
             if OmegaConf.select(saved, key) not in (None, False, True, 1024):  # not a removed default
                 notes.append(f"{key}={OmegaConf.select(saved, key)} is no longer an option: {what}")
             node.pop(name)
+    if "td3" in saved and "impl" not in saved.td3:  # runs before td3.impl ran TD3Loss eagerly: go on so
+        saved.td3.impl = "torchrl"
     for key, old, new in (("sac.impl", "fused", "compiled"), ("reward.kernel", "chunked", "auto")):
         if OmegaConf.select(saved, key) == old:
             OmegaConf.update(saved, key, new)

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch.func import functional_call, grad
 
+from torchrl_sors.agents.compiled_adam import BoundAdam
 from torchrl_sors.agents.sac_losses import FusedSACLoss, sac_losses
 
 __all__ = ["CompiledSACUpdate", "METRICS"]
@@ -62,80 +61,33 @@ class CompiledSACUpdate:
     """
 
     def __init__(self, fused: FusedSACLoss, optimizer: torch.optim.Optimizer, *, polyak: float, compile: bool = True):
-        if not isinstance(optimizer, torch.optim.Adam):
-            raise TypeError(f"CompiledSACUpdate: needs a torch.optim.Adam, got {type(optimizer).__name__}.")
         if not 0.0 <= polyak < 1.0:
             raise ValueError(f"CompiledSACUpdate: polyak={polyak!r} must be in [0, 1).")
         self.fused, self.optimizer, self.polyak = fused, optimizer, float(polyak)
         self._actor_names = [name for name, _ in fused.actor_net.named_parameters()]
         self._step = torch.compile(self._update, fullgraph=True) if compile else self._update
+        actor = list(fused.actor_net.parameters())
+        q = [t for layer in fused.q_layers for t in layer]
+        self._adam = BoundAdam(optimizer, [*actor, *q, fused.loss.log_alpha], owner="CompiledSACUpdate")
+        self._num_actor, self._num_q = len(actor), len(q)
         self.bind()
 
     def bind(self) -> None:
         """(Re)reads the parameters, targets, learning rates and Adam state (e.g. after a load)."""
-        fused, optimizer = self.fused, self.optimizer
-        actor = list(fused.actor_net.parameters())
-        q = [t for layer in fused.q_layers for t in layer]
-        params = [*actor, *q, fused.loss.log_alpha]
-        # The optimiser holds SACLoss's parameter objects, matched here by storage.
-        held = {}
-        for group in optimizer.param_groups:
-            if group.get("amsgrad") or group.get("weight_decay") or group.get("maximize"):
-                raise ValueError("CompiledSACUpdate: supports plain Adam (no amsgrad, weight decay or maximize).")
-            held.update((p.data_ptr(), (p, group)) for p in group["params"])
-        if len(held) != len(params) or any(p.data_ptr() not in held for p in params):
-            raise ValueError(
-                "CompiledSACUpdate: the optimiser must hold exactly the actor, Q-net and temperature parameters."
-            )
-        self._lr, self._beta1, self._beta2, self._eps = [], [], [], []
-        self._moments, self._sq_moments, self._steps = [], [], []
-        for p in params:
-            key, group = held[p.data_ptr()]
-            state = optimizer.state[key]
-            if not state:  # what Adam creates on its first step (its step count as a float32 tensor)
-                state["step"] = torch.zeros((), dtype=torch.float32, device=p.device)
-                state["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
-                state["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
-            self._moments.append(state["exp_avg"])
-            self._sq_moments.append(state["exp_avg_sq"])
-            self._steps.append(state["step"])
-            self._lr.append(float(group["lr"]))
-            self._beta1.append(float(group["betas"][0]))
-            self._beta2.append(float(group["betas"][1]))
-            self._eps.append(float(group["eps"]))
-        counts = {int(step) for step in self._steps}
-        if len(counts) != 1:
-            raise ValueError(f"CompiledSACUpdate: Adam's step counts differ between parameters ({sorted(counts)}).")
-        self._t = counts.pop()  # the update count, mirrored in Python for the bias corrections
-        self._params = [p.detach() for p in params]  # views: in-place updates reach the parameters
-        self._targets = [t.detach() for layer in fused.target_layers for t in layer]
-        self._num_actor, self._num_q = len(actor), len(q)
-        self._target_entropy = float(fused.loss.target_entropy)  # a lazily filled buffer: read it here
+        self._adam.bind()
+        self._params = [p.detach() for p in self._adam.params]  # views: in-place updates reach the parameters
+        self._targets = [t.detach() for layer in self.fused.target_layers for t in layer]
+        self._target_entropy = float(self.fused.loss.target_entropy)  # a lazily filled buffer: read it here
 
     def __call__(self, obs, action, next_obs, reward, not_terminated) -> torch.Tensor:
         """One update on a batch; returns the ``[5]`` tensor of :data:`METRICS` (no device sync)."""
         noise = self.fused.noise(obs.shape[0])
-        self._t += 1
-        out = self._step(
-            self._params,
-            self._moments,
-            self._sq_moments,
-            self._steps,
-            self._targets,
-            (obs, action, next_obs, reward, not_terminated),
-            noise,
-            self._bias_corrections(self._t),
+        adam = self._adam
+        corrections = adam.corrections()
+        batch = (obs, action, next_obs, reward, not_terminated)
+        return self._step(
+            self._params, adam.moments, adam.sq_moments, adam.steps, self._targets, batch, noise, corrections
         )
-        return out
-
-    def _bias_corrections(self, t: int) -> torch.Tensor:
-        """Adam's step sizes ``lr / (1 - beta1**t)`` and ``sqrt(1 - beta2**t)`` per parameter.
-
-        Computed here in Python floats (float64), as ``torch.optim.Adam`` computes them, and passed
-        to the program as one tensor: inside it, inductor recomputed the float64 powers for every
-        element of the fused Adam loop (0.66 of ~3.7 ms per update, profiled)."""
-        rows = [(lr / (1 - b1**t), math.sqrt(1 - b2**t)) for lr, b1, b2 in zip(self._lr, self._beta1, self._beta2)]
-        return torch.tensor(rows, dtype=self._params[0].dtype, device=self._params[0].device)
 
     def _update(self, params, moments, sq_moments, steps, targets, batch, noise, corrections) -> torch.Tensor:
         fused, na, nq = self.fused, self._num_actor, self._num_q
@@ -161,14 +113,7 @@ class CompiledSACUpdate:
 
         grads, metrics = grad(objective, has_aux=True)(params)
         with torch.no_grad():
-            # torch.optim.Adam's (single-tensor) update, written out so that it joins the graph.
-            for i, (p, g) in enumerate(zip(params, grads)):
-                steps[i].add_(1)  # Adam's own step count, kept for checkpoints
-                moments[i].lerp_(g, 1 - self._beta1[i])
-                sq_moments[i].mul_(self._beta2[i]).addcmul_(g, g, value=1 - self._beta2[i])
-                step_size, bias2_sqrt = corrections[i, 0], corrections[i, 1]
-                denom = sq_moments[i].sqrt() / bias2_sqrt + self._eps[i]
-                p.sub_(step_size * moments[i] / denom)
+            self._adam.step(params, grads, corrections, moments, sq_moments, steps)  # joins the graph
             # SoftUpdate: target <- polyak * target + (1 - polyak) * param, for the Q-nets.
             torch._foreach_lerp_(targets, params[na : na + nq], 1 - self.polyak)
         return metrics

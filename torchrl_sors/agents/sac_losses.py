@@ -10,7 +10,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.objectives import SACLoss
 
-__all__ = ["FusedSACLoss", "sac_losses"]
+__all__ = ["FusedSACLoss", "sac_losses", "transition_tensors"]
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
@@ -69,10 +69,7 @@ class FusedSACLoss:
 
     def batch_tensors(self, batch: TensorDictBase) -> tuple[torch.Tensor, ...]:
         """``(obs, action, next_obs, reward, not_terminated)`` of a batch of any batch shape."""
-        nxt = batch.get("next")
-        reward = nxt.get(self.reward_key).reshape(batch.shape)
-        not_terminated = (~nxt.get("terminated")).reshape(batch.shape).to(reward.dtype)
-        return batch.get("observation"), batch.get("action"), nxt.get("observation"), reward, not_terminated
+        return transition_tensors(batch, self.reward_key)
 
     def noise(self, batch_size: int) -> tuple[torch.Tensor, torch.Tensor]:
         """The standard normal draws of one update, in ``SACLoss``'s order (next actions, then current)."""
@@ -93,6 +90,15 @@ class FusedSACLoss:
             target_entropy=self.loss.target_entropy,
             affine=(self.centre, self.half_range, self.log_half_range) if self.affine else None,
         )
+
+
+def transition_tensors(batch: TensorDictBase, reward_key: str) -> tuple[torch.Tensor, ...]:
+    """``(obs, action, next_obs, reward, not_terminated)`` of a batch of transitions of any batch
+    shape: what a TD(0) target reads (``("next", reward_key)``, bootstrapping unless ``terminated``)."""
+    nxt = batch.get("next")
+    reward = nxt.get(reward_key).reshape(batch.shape)
+    not_terminated = (~nxt.get("terminated")).reshape(batch.shape).to(reward.dtype)
+    return batch.get("observation"), batch.get("action"), nxt.get("observation"), reward, not_terminated
 
 
 def _tanh_normal_sample(loc, scale, eps, affine):

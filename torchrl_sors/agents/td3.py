@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
@@ -12,6 +14,8 @@ from torchrl.modules import MLP, ValueOperator
 from torchrl.objectives import SoftUpdate, TD3Loss
 
 from torchrl_sors.agents.base import Agent, Sample, check_finite
+from torchrl_sors.agents.compiled_td3 import CompiledTD3Update
+from torchrl_sors.agents.sac_losses import transition_tensors
 from torchrl_sors.config import AgentConfig, TD3Config
 
 __all__ = ["TD3Agent", "GaussianExploration"]
@@ -78,13 +82,16 @@ class TD3Agent(Agent):
 
     ``update(batch)`` runs one update on a sampled batch (reward under ``("next", reward_key)``)
     and returns its metrics; ``actor`` is the deterministic policy (evaluation), ``collect_policy``
-    adds the exploration noise.
+    adds the exploration noise. With ``td3.impl="compiled"`` (the default) an update is one or two
+    compiled programs (:class:`~torchrl_sors.agents.compiled_td3.CompiledTD3Update`) and a round's
+    batches come from one draw of ``rounds * batch_size`` transitions, as SAC's; otherwise
+    ``TD3Loss`` itself, eager (``td3.impl="torchrl"``). ``TD3Loss`` owns every parameter either way.
 
     Examples:
         >>> from torchrl_sors.config import AgentConfig, EnvConfig, TD3Config
         >>> from torchrl_sors.envs import make_env
         >>> env = make_env(EnvConfig(name="hopper", id="Hopper-v5"), seed=0)
-        >>> agent = TD3Agent(env, TD3Config(hidden_sizes=[32, 32]), AgentConfig(), reward_key="reward")
+        >>> agent = TD3Agent(env, TD3Config(hidden_sizes=[32, 32], impl="torchrl"), AgentConfig(), reward_key="reward")
         >>> batch = env.rollout(8, agent.collect_policy)
         >>> sorted(agent.update(batch)), sorted(agent.update(batch))  # policy_delay=2
         (['loss_qvalue'], ['loss_actor', 'loss_qvalue'])
@@ -139,11 +146,22 @@ class TD3Agent(Agent):
         self.collect_policy = GaussianExploration(net, sigma=cfg.exploration_noise)
         self.policy_delay = cfg.policy_delay
         self.rounds, self.batch_size = schedule.updates_per_round, schedule.batch_size
+        self.reward_key = reward_key
+        self.step = None  # td3.impl=compiled: the Q-update and the actor update, a program each
+        if cfg.impl == "compiled":
+            self.step = CompiledTD3Update(self.loss, self.actor_optim, self.qvalue_optim, polyak=schedule.polyak)
         self.updates = 0
+        self._session_first = 0
+
+    def begin_session(self) -> None:
+        """The session's first ``policy_delay`` updates compile both programs: timed apart as "compile"."""
+        self._session_first = self.updates
 
     def update(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
         """One Q-update; every ``policy_delay``-th also updates the actor and the targets (and
         returns ``loss_actor`` beside ``loss_qvalue``)."""
+        if self.step is not None:
+            return self._compiled_update(transition_tensors(batch, self.reward_key))
         q_loss, _ = self.loss.value_loss(batch)
         self._check("loss_qvalue", q_loss)
         self.qvalue_optim.zero_grad()
@@ -161,16 +179,34 @@ class TD3Agent(Agent):
             metrics["loss_actor"] = actor_loss.detach()
         return metrics
 
+    def _compiled_update(self, tensors: tuple[torch.Tensor, ...]) -> dict[str, torch.Tensor]:
+        self.updates += 1
+        first = self.updates - self._session_first <= self.policy_delay  # compiles (or loads) a program
+        with timeit("compile") if first else contextlib.nullcontext():
+            return self.step(*tensors, update_actor=self.updates % self.policy_delay == 0)
+
     def update_round(self, sample: Sample) -> dict[str, float]:
         """A round of ``agent.updates_per_round`` updates on freshly sampled (and relabelled) batches."""
         values: dict[str, list] = {}
-        for _ in range(self.rounds):
+        if self.step is not None:
             with timeit("agent_sample"):
-                batch = sample(self.batch_size)
-            for key, value in self.update(batch).items():
-                values.setdefault(key, []).append(value)
+                batches = transition_tensors(
+                    sample(self.rounds * self.batch_size).reshape(self.rounds, -1), self.reward_key
+                )
+            for i in range(self.rounds):
+                for key, value in self._compiled_update(tuple(t[i] for t in batches)).items():
+                    values.setdefault(key, []).append(value)
+        else:
+            for _ in range(self.rounds):
+                with timeit("agent_sample"):
+                    batch = sample(self.batch_size)
+                for key, value in self.update(batch).items():
+                    values.setdefault(key, []).append(value)
+        means = {key: torch.stack(v).mean() for key, v in values.items()}
+        if not all(torch.isfinite(m) for m in means.values()):  # a non-finite loss anywhere in the round
+            raise FloatingPointError(f"non-finite TD3 loss { ({k: m.item() for k, m in means.items()}) }")
         check_finite("TD3 parameters", self.parameters())
-        return {f"td3/{k}": torch.stack(v).mean().item() for k, v in values.items()}
+        return {f"td3/{k}": m.item() for k, m in means.items()}
 
     def checkpoint_state(self) -> dict:
         return {"td3": self.state_dict()}
@@ -199,3 +235,5 @@ class TD3Agent(Agent):
         self.actor_optim.load_state_dict(state["actor_optim"])
         self.qvalue_optim.load_state_dict(state["qvalue_optim"])
         self.updates = state["updates"]
+        if self.step is not None:
+            self.step.bind()  # the optimisers' state tensors were replaced
