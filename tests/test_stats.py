@@ -1,0 +1,60 @@
+"""The few-seed statistics (rliable) on run directories with known scores."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rliable", reason="needs the stats extra (rliable)")
+
+from tests.test_plot import write_run  # noqa: E402
+from torchrl_sors.plot import load_runs  # noqa: E402
+from torchrl_sors.stats import aggregate_table, env_scores, main  # noqa: E402
+
+# env -> method -> the three seeds' returns at the env's step (an earlier evaluation is 0)
+SCORES = {
+    "hopper": {"sors": [300, 500, 700], "sac": [90, 100, 110], "sac_dense": [600, 500, 700]},
+    "walker2d": {"sors": [100, 150, 200], "sac": [100, 150, 200], "sac_dense": [400, 400, 400]},
+}
+AT = {"hopper": 2000, "walker2d": 4000}
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    for env, methods in SCORES.items():
+        for method, values in methods.items():
+            for seed, value in enumerate(values):  # a later evaluation past --at is not read
+                rows = [(1000, 0.0), (AT[env], value), (AT[env] + 1000, 9999.0)]
+                write_run(root / f"{env}_{method}_{seed}", env, method, seed, rows)
+    return root
+
+
+def test_scores_are_each_seeds_evaluation_at_the_envs_step(root):
+    scores = env_scores(load_runs([root]), AT)
+    for env, methods in SCORES.items():
+        for method, values in methods.items():
+            np.testing.assert_array_equal(scores[env][method], values)
+
+
+def test_table_normalises_by_the_two_baselines_and_compares_sors_with_sac_delayed(root):
+    text = aggregate_table(env_scores(load_runs([root]), AT), reps=200)
+    assert "| hopper | SORS | 3 | 500.0 ± 163.3 | 500.0 [" in text  # population std, IQM of 3 = mean
+    # normalised: hopper (x - 100) / 500 -> SORS 0.4, 0.8, 1.2; walker2d (x - 150) / 250 -> -0.2, 0, 0.2
+    assert "seeds 3 per env" in text
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in text.splitlines() if line.startswith("| ")}
+    sors = rows["SORS"].split(" | ")
+    assert sors[2].startswith("0.40 [")  # mean of 0.4, 0.8, 1.2, -0.2, 0, 0.2
+    assert rows["SAC (delayed reward)"].split(" | ")[2].startswith("0.00 [")
+    assert rows["SAC (dense reward)"].split(" | ")[2].startswith("1.00 [")
+    # SORS beats every delayed-SAC seed on hopper; on walker2d the scores are the same runs' values
+    assert rows["hopper"].endswith("| 1.00 [1.00, 1.00] |")
+    assert rows["walker2d"].startswith("| walker2d | 0.50 [")
+    assert rows["all envs"].startswith("| all envs | 0.75 [")
+
+
+def test_cli_writes_the_table_and_refuses_a_bad_step(root, tmp_path, capsys):
+    out = tmp_path / "stats.md"
+    main([str(root), "--at", "hopper=2000,walker2d=4000", "--reps", "100", "--out", str(out)])
+    assert "P(SORS > SAC-delayed)" in out.read_text() and "P(SORS > SAC-delayed)" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main([str(root), "--at", "hopper"])
+    assert "need ENV=STEP" in capsys.readouterr().err
