@@ -6,7 +6,7 @@ ENV ?= hopper
 ARGS ?=
 
 .PHONY: setup train test lint format example reproduce-hopper reproduce-hopper-toolkit reproduce-walker2d reproduce-halfcheetah
-.PHONY: reproduce-halfcheetah-k stats
+.PHONY: reproduce-halfcheetah-k stats reproduce-swimmer reproduce-ant reproduce-humanoid reproduce-hopper-td3
 
 HOPPER_100K := benchmarks/results/hopper_100k
 
@@ -60,6 +60,17 @@ reproduce-hopper-toolkit: setup
 	$(PY) -m torchrl_sors.plot $(HOPPER_100K)/runs --ema 0.6 --steps 25000,50000,75000,100000 \
 		--out $(HOPPER_100K)/figure.png --table $(HOPPER_100K)/table.md
 
+# Issue 22: TD3 with its own baseline on Hopper 100k, after the TD3 fixes and with the compiled TD3
+# update: SORS + TD3 and TD3 on the delayed reward (hopper_delayed_td3_seedN), seeds 0-2, into
+# runs_td3/ (the runs/hopper_sors_td3_* there predate the fixes), then one figure of both folders.
+reproduce-hopper-td3: setup
+	$(PY) -m torchrl_sors.train -m seed=0,1,2 reward=sors,delayed agent=td3 +env=hopper total_steps=100000 \
+		num_threads=1 checkpoint_interval=10000 logger.wandb=disabled logger.progress=false \
+		hydra.sweep.dir=$(HOPPER_100K)/runs_td3 'hydra.sweep.subdir=$${sors_run_name:_}'
+	$(PY) -m torchrl_sors.plot $(HOPPER_100K)/runs_td3 $(HOPPER_100K)/runs/hopper_sors_seed* $(HOPPER_100K)/runs/hopper_sac_seed* \
+		--ema 0.6 --steps 25000,50000,75000,100000 --details \
+		--out $(HOPPER_100K)/figure_td3.png --table $(HOPPER_100K)/table_td3.md
+
 # Issue 13: delayed Walker2d-v5 and HalfCheetah-v5 at 200k env steps, 3 algos x 3 seeds each, then the
 # figure, the table and the comparison with the paper (benchmarks/results/ENV_200k/). Every run
 # checkpoints each 10k steps: rerunning the target resumes unfinished runs where they stopped.
@@ -82,8 +93,11 @@ reproduce-halfcheetah-k: setup
 		--ema 0.6 --steps 50000,100000,150000,200000 --paper --details \
 		--out benchmarks/results/halfcheetah_200k/figure_k$(K).png --table benchmarks/results/halfcheetah_200k/table_k$(K).md
 
-reproduce-walker2d reproduce-halfcheetah: reproduce-%: setup
-	$(PY) -m torchrl_sors.train -m seed=0,1,2 algo=sors,sac,sac_dense +env=$* total_steps=200000 num_threads=1 \
+# Issue 22: the same for Swimmer-v5, Ant-v5 and Humanoid-v5; SEEDS=3,4 adds seeds (HalfCheetah's five).
+SEEDS ?= 0,1,2
+
+reproduce-walker2d reproduce-halfcheetah reproduce-swimmer reproduce-ant reproduce-humanoid: reproduce-%: setup
+	$(PY) -m torchrl_sors.train -m seed=$(SEEDS) algo=sors,sac,sac_dense +env=$* total_steps=200000 num_threads=1 \
 		checkpoint_interval=10000 logger.wandb=disabled logger.progress=false hydra.sweep.dir=benchmarks/results/$*_200k/runs \
 		'hydra.sweep.subdir=$${sors_run_name:_}'
 	$(PY) -m torchrl_sors.plot benchmarks/results/$*_200k/runs --ema 0.6 --steps 50000,100000,150000,200000 --paper --details \
