@@ -361,13 +361,14 @@ def test_sors_trains_and_resumes_on_cuda(tmp_path):
 
 
 def test_reward_precision_auto_resolves_from_the_cpu(monkeypatch):
-    from torchrl_sors import config
+    from torchrl_sors.modules import onednn_kernel
 
     cases = ((True, True, "cpu", "bf16"), (False, True, "cpu", "fp32"), (True, True, "cuda", "fp32"))
     cases += ((True, False, "cpu", "fp32"),)  # bf16 units, but a PyTorch build without oneDNN's bf16
     for native, onednn_bf16, device, expected in cases:
-        monkeypatch.setattr(config, "native_bf16_matmul", lambda native=native: native)
-        monkeypatch.setattr(config, "onednn_available", lambda p="fp32", ok=onednn_bf16: p == "fp32" or ok)
+        # apply_preset imports them from onednn_kernel when it runs (config.py loads no torch)
+        monkeypatch.setattr(onednn_kernel, "native_bf16_matmul", lambda native=native: native)
+        monkeypatch.setattr(onednn_kernel, "onednn_available", lambda p="fp32", ok=onednn_bf16: p == "fp32" or ok)
         cfg = tiny_config(device=device)
         cfg.reward.precision = "auto"
         assert apply_preset(cfg).reward.precision == expected
