@@ -64,7 +64,7 @@ def test_compiled_updates_equal_td3loss_backward_adam_and_soft_update(env_id):
             torch.testing.assert_close(b["exp_avg"], a["exp_avg"], rtol=1e-3, atol=1e-7)
 
 
-def test_compiled_rounds_checkpoint_and_resume_as_one_run(tmp_path):
+def test_compiled_rounds_checkpoint_and_resume_as_one_run_and_stop_on_a_non_finite_loss(tmp_path):
     """A round draws its batches at once; a checkpoint taken between rounds resumes the same updates."""
     env = TransformedEnv(GymEnv("Hopper-v5"), DoubleToFloat())
     data = torch.cat(_batches(env, 4))
@@ -88,13 +88,10 @@ def test_compiled_rounds_checkpoint_and_resume_as_one_run(tmp_path):
     for name, value in straight.loss.state_dict().items():
         torch.testing.assert_close(resumed.loss.state_dict()[name], value, rtol=0, atol=0, msg=name)
 
-
-def test_a_non_finite_loss_stops_the_round_by_name():
-    env = TransformedEnv(GymEnv("Hopper-v5"), DoubleToFloat())
-    agent = _agent(env, "compiled")
-    batch = _batches(env, 1)[0]
-    batch["next", "reward"][0] = float("nan")
+    # a non-finite loss anywhere in a round stops it, by name (the same agent: nothing recompiles)
+    bad = data.clone()
+    bad["next", "reward"][0] = float("nan")
     with pytest.raises(FloatingPointError, match="non-finite TD3 loss.*loss_qvalue"):
-        agent.update_round(lambda n: batch[:n])
+        resumed.update_round(lambda n: bad[:n])
     with pytest.raises(ValueError, match="td3.impl='jit'; expected compiled or torchrl"):
         TD3Config(impl="jit")
