@@ -7,6 +7,8 @@ import sys
 import zipfile
 from pathlib import Path
 
+from tests.test_train_cli import SMOKE
+
 ROOT = Path(__file__).parents[1]
 
 
@@ -56,7 +58,7 @@ def test_issue19_item1_wheel_carries_the_configs_and_its_cli_runs_from_another_d
     )  # fmt: skip
     assert Path(where.stdout.strip()).is_relative_to(site)
     run_dir = elsewhere / "run"
-    args = ["+env=hopper", "+experiment=smoke", "total_steps=1000", "logger.wandb=disabled", f"hydra.run.dir={run_dir}"]
+    args = [*SMOKE, "total_steps=1000", "logger.wandb=disabled", f"hydra.run.dir={run_dir}"]
     out = subprocess.run(
         [sys.executable, "-m", "torchrl_sors.train", *args],
         cwd=elsewhere, env=env, capture_output=True, text=True, timeout=300,

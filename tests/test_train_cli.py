@@ -14,7 +14,11 @@ import torch
 from omegaconf import OmegaConf
 
 ROOT = Path(__file__).parents[1]
-SMOKE = ["+env=hopper", "+experiment=smoke"]
+DEFAULTS = ["+env=hopper", "+experiment=smoke"]
+# The CLI tests of launchers, signals, resume and logging run TorchRL's eager losses: compiling the
+# updates costs each process 7-40 s here, and the compiled paths are tested in-process
+# (test_compiled_sac, test_compiled_td3, test_reward_sources) and through the CLI by the smoke test.
+SMOKE = [*DEFAULTS, "sac.impl=torchrl", "td3.impl=torchrl"]
 
 
 def train(*args, cwd, check=True, timeout=300):
@@ -38,7 +42,7 @@ def scalars(run_dir: Path, name: str) -> list[tuple[int, float]]:
 
 def test_smoke_run_updates_reward_and_sac_and_writes_logs_and_checkpoint(tmp_path):
     run_dir = tmp_path / "run"
-    out = train(*SMOKE, f"hydra.run.dir={run_dir}", cwd=tmp_path)
+    out = train(*DEFAULTS, f"hydra.run.dir={run_dir}", cwd=tmp_path)  # every default, the compiled SAC update too
     assert "done: 1500 env steps" in out.stdout
     assert scalars(run_dir, "counters/reward_updates")[-1][1] >= 1
     assert scalars(run_dir, "counters/agent_updates")[-1][1] >= 1
