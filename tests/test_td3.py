@@ -105,10 +105,11 @@ def _snapshot(agent: TD3Agent) -> dict:
 @pytest.mark.parametrize("policy_delay", [2, 3])
 def test_issue19_item16_actor_and_targets_update_only_every_policy_delay_th_update(policy_delay):
     env = _gym("Hopper-v5")
-    cfg = TD3Config(hidden_sizes=[16, 16], policy_delay=policy_delay)
+    # the compiled update (the default) at test_compiled_td3's sizes: its programs come from the cache
+    cfg = TD3Config(hidden_sizes=[64, 64], policy_delay=policy_delay)
     agent = TD3Agent(env, cfg, AgentConfig(), reward_key="reward")
     torch.manual_seed(0)
-    batch = env.rollout(32, agent.collect_policy, break_when_any_done=False)
+    batch = env.rollout(100, agent.collect_policy, break_when_any_done=False)
     for update in range(1, 3 * policy_delay + 1):
         before = _snapshot(agent)
         metrics = agent.update(batch)

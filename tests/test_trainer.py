@@ -198,6 +198,7 @@ def test_paper_preset_labels_and_loss_use_the_same_discounted_return(tmp_path):
     predicted return both use reward.discount (issue 10.5)."""
     cfg = tiny_config(preset="paper")
     cfg.total_steps = 600
+    cfg.sac.impl = "torchrl"  # the paper's 3 x 256 SAC would compile a program of its own, here beside the point
     trainer = Trainer(cfg, tmp_path)
     assert trainer.reward.pairs.discount == trainer.reward.learner.loss.discount == 0.99
     trainer.train()
