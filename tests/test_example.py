@@ -14,10 +14,9 @@ def load_example():
 
 
 def test_end_to_end_example_runs_reward_and_sac_updates_on_learned_reward():
-    stats = load_example().main(total_frames=1000, warmup=500, reward_every=250, reward_steps=5)
-    assert stats["reward_updates"] >= 2
-    assert stats["sac_updates"] >= 1
-    assert stats["sac_updates"] == 50 * (1000 - 500) // 50 + 50  # every 50 frames from the first reward update
+    stats = load_example().main(total_frames=700, warmup=500, reward_every=100, reward_steps=5)
+    assert stats["reward_updates"] == 3 * 5  # at frames 500, 600 and 700
+    assert stats["sac_updates"] == 50 * (700 - 500) // 50 + 50  # every 50 frames from the first reward update
     sac_loss, batch = stats["sac_loss"], stats["sac_rb"].sample()
     assert ("next", "learned_reward") in sac_loss.in_keys and ("next", "reward") not in sac_loss.in_keys
 
