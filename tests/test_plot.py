@@ -233,3 +233,21 @@ def test_runs_with_step_subsets_are_a_line_of_their_own(tmp_path):
     with (tmp_path / "k100" / "config.yaml").open("a") as f:
         f.write("reward:\n  steps_per_episode: 100\n")
     assert sorted(r.method for r in load_runs([tmp_path])) == ["sors", "sors_k100"]
+
+
+def test_every_line_of_a_figure_gets_its_own_colour(tmp_path):
+    """A line the plot has no colour for (a sweep's ``sors_k100``) must not take a known line's."""
+    from matplotlib.colors import to_hex
+
+    from torchrl_sors.plot import COLORS, line_colors, plot
+
+    methods = [*COLORS, "sors_k100", "sors_k50"]
+    colors = line_colors(methods)
+    assert colors["sors"] == COLORS["sors"] and len({to_hex(c) for c in colors.values()}) == len(methods)
+    for method in ("sors", "sac", "sors_k100"):
+        write_run(tmp_path / method, "halfcheetah", "sors", 0, [(1000, 1.0), (2000, 2.0)])
+    with (tmp_path / "sors_k100" / "config.yaml").open("a") as f:
+        f.write("reward:\n  steps_per_episode: 100\n")
+    (tmp_path / "sac" / "config.yaml").write_text("env:\n  name: halfcheetah\nalgo: sac\nseed: 0\n")
+    figure = plot(load_runs([tmp_path]), tmp_path / "fig.png")
+    assert figure.is_file()

@@ -56,6 +56,16 @@ COLORS = {
     "sors_td3": "tab:brown",
     "delayed_td3": "tab:gray",
 }
+#: Colours for lines of other names (e.g. a sweep's ``sors_k100``), none of them one of ``COLORS``.
+SPARE_COLORS = ("tab:pink", "tab:olive", "tab:cyan", "black", "gold", "navy", "lime", "maroon")
+
+
+def line_colors(methods) -> dict[str, str]:
+    """One colour per method: ``COLORS`` for the known ones, then ``SPARE_COLORS`` in sorted order."""
+    methods = set(methods)
+    others = sorted(m for m in methods if m not in COLORS)
+    spare = {m: SPARE_COLORS[i % len(SPARE_COLORS)] for i, m in enumerate(others)}
+    return {m: COLORS.get(m) or spare[m] for m in methods}
 
 
 @dataclass
@@ -271,10 +281,11 @@ def plot(runs, out, *, ema: float = 0.0) -> Path:
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, len(envs), squeeze=False)[0]
     handles = {}
+    colors = line_colors(method for _, method in agg)
     for (env, method), (steps, mean, std, _n) in agg.items():
         ax = axes[envs.index(env)]
         label = LABELS.get(method, method)
-        (line,) = ax.plot(steps, mean, color=COLORS.get(method), marker="o" if len(steps) == 1 else None)
+        (line,) = ax.plot(steps, mean, color=colors[method], marker="o" if len(steps) == 1 else None)
         ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2, linewidth=0)
         handles.setdefault(label, line)
     for env, ax in zip(envs, axes):
