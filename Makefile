@@ -25,7 +25,7 @@ example: setup
 train: setup
 	$(PY) -m torchrl_sors.train +env=$(ENV) $(ARGS)
 
-test: setup  # the suite on every core (pytest-xdist; ~10 min on 2 cores): `pytest FILE` runs one file
+test: setup  # the suite on every core (pytest-xdist; ~11 min on 2 cores, cold compile cache): `pytest FILE` runs one file
 	$(PY) -m pytest -n auto --dist worksteal
 
 lint: setup
