@@ -35,7 +35,9 @@ from omegaconf import OmegaConf
 from torchrl_sors.config import run_label
 from torchrl_sors.paper_results import PAPER
 
-__all__ = ["Run", "load_runs", "aggregate", "table", "comparison", "per_seed", "diagnostics", "plot", "main"]
+__all__ = [
+    "Run", "load_runs", "aggregate", "table", "comparison", "per_seed", "diagnostics", "line_colors", "plot", "main",
+]  # fmt: skip
 
 CSV = Path("logs", "scalars", "eval", "true_return.csv")
 LABELS = {
