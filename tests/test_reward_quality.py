@@ -83,6 +83,18 @@ def test_each_setting_trains_with_the_runs_components_and_learns_to_rank(hopper_
     assert set(SETTINGS) >= {"fp32", "bf16", "groups4", "rrd", "paper_net", "state_only"}
 
 
+def test_the_fp32_reference_stays_fp32_where_the_default_would_take_bf16(hopper_data, monkeypatch):
+    """The default precision is auto (bf16 on CPUs with bf16 units): the benchmark's reference must not follow it."""
+    from torchrl_sors.modules import onednn_kernel
+
+    monkeypatch.setattr(onednn_kernel, "native_bf16_matmul", lambda: True)
+    monkeypatch.setattr(onednn_kernel, "onednn_available", lambda precision="fp32": True)
+    train, _ = hopper_data[1].split(0.3, seed=0)
+    reward, _ = train_offline(train, "fp32", seed=0, rounds=1, steps_per_round=1)
+    reward.close()
+    assert reward.learner.loss.precision == "fp32"
+
+
 def test_the_command_line_builds_a_dataset_runs_resumably_and_tabulates(tmp_path):
     from tests.test_trainer import tiny_config
     from torchrl_sors.trainer import Trainer

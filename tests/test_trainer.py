@@ -370,8 +370,10 @@ def test_reward_precision_auto_resolves_from_the_cpu(monkeypatch):
         # apply_preset imports them from onednn_kernel when it runs (config.py loads no torch)
         monkeypatch.setattr(onednn_kernel, "native_bf16_matmul", lambda native=native: native)
         monkeypatch.setattr(onednn_kernel, "onednn_available", lambda p="fp32", ok=onednn_bf16: p == "fp32" or ok)
+        assert tiny_config(device=device).reward.precision == expected  # the default, auto, resolved
         cfg = tiny_config(device=device)
-        cfg.reward.precision = "auto"
-        assert apply_preset(cfg).reward.precision == expected
+        cfg.reward.precision = "fp32"
+        assert apply_preset(cfg).reward.precision == "fp32"  # fp32 asked for stays fp32 on a bf16 CPU
+    assert RewardConfig().precision == "auto"
     with pytest.raises(ValueError, match="reward.precision='fp16'; expected fp32, bf16 or auto"):
         RewardConfig(precision="fp16")

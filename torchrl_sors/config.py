@@ -168,7 +168,7 @@ class RewardConfig:
     weight_decay: float = 1e-5
     discount: float | None = None  # of the predicted return; None: from the preset (released 1, paper agent.gamma)
     kendall_episodes: int = 50  # recent episodes of the Kendall-tau diagnostic
-    precision: str = "fp32"  # fp32 | bf16 | auto (input precision of the reward net's products; auto: bf16 on
+    precision: str = "auto"  # auto | fp32 | bf16 (input precision of the reward net's products; auto: bf16 on
     # CPUs with bf16 matrix units, fp32 elsewhere and off the CPU; resolved when the run starts)
     kernel: str = "auto"  # auto | onednn | autograd (how the reward SGD step runs; see PreferenceLoss)
     # each episode's return from K random steps of it, scaled by T/K (None: the paper's whole-episode sums)
