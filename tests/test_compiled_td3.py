@@ -88,7 +88,7 @@ def test_compiled_rounds_checkpoint_and_resume_as_one_run_and_stop_on_a_non_fini
     for name, value in straight.loss.state_dict().items():
         torch.testing.assert_close(resumed.loss.state_dict()[name], value, rtol=0, atol=0, msg=name)
 
-    # a non-finite loss anywhere in a round stops it, by name (the same agent: nothing recompiles)
+    # a non-finite loss anywhere in a round stops it, by name (checked on the resumed agent)
     bad = data.clone()
     bad["next", "reward"][0] = float("nan")
     with pytest.raises(FloatingPointError, match="non-finite TD3 loss.*loss_qvalue"):
