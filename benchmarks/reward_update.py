@@ -7,7 +7,7 @@
 Each member gets its own 10 pairs (the released code), so one step runs every member over 20,000
 steps: 80,000 (s, a) rows through the ensemble, forward and backward, then AdamW. Prints one line per
 (preset, path, precision): the plain autograd path (`reward.kernel=autograd`; bf16 by autocast) and the
-whole-batch oneDNN path (`reward.kernel=onednn`, what `auto` picks on CPU). `in_features` defaults
+whole-batch oneDNN path (`reward.kernel=onednn`, what `auto` picks on CPUs with AVX-512). `in_features` defaults
 to HalfCheetah-v5's 17 + 6. `--heap keep`
 (default, as the trainer's `keep_freed_memory=true`) keeps freed memory mapped; `default` is glibc's.
 `--check-inputs both` times each path with and without `PreferenceLoss`'s input checks (ids without

@@ -78,12 +78,21 @@ def test_every_kernel_gives_the_same_preference_loss(member):
             torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-7)
 
 
-def test_auto_kernel_is_onednn_on_cpu_and_autograd_elsewhere():
+CAPABILITIES = [("AVX512", "onednn"), ("AVX2", "autograd"), ("DEFAULT", "autograd")]
+
+
+@pytest.mark.parametrize("capability, fp32_kernel", CAPABILITIES)
+def test_auto_kernel_is_onednn_where_its_fused_tanh_is_fast_else_autograd(monkeypatch, capability, fp32_kernel):
+    # oneDNN's fused tanh is fast with AVX-512 and slower than ATen's tanh on an AVX2-only CPU
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: capability)
     loss = PreferenceLoss(RewardEnsemble(5))
     assert loss.kernel == "auto"
-    assert loss.resolved_kernel("cpu") == "onednn"
+    assert loss.resolved_kernel("cpu") == fp32_kernel
     assert loss.resolved_kernel("cuda") == "autograd"
     assert PreferenceLoss(RewardEnsemble(5), kernel="autograd").resolved_kernel("cpu") == "autograd"
+    assert PreferenceLoss(RewardEnsemble(5), kernel="onednn").resolved_kernel("cpu") == "onednn"
+    if onednn_available("bf16"):  # bf16 runs oneDNN wherever it runs at all
+        assert PreferenceLoss(RewardEnsemble(5), precision="bf16").resolved_kernel("cpu") == "onednn"
 
 
 def test_bad_arguments_are_named():

@@ -361,6 +361,20 @@ def test_sors_trains_and_resumes_on_cuda(tmp_path):
     assert resumed.env_steps == 1500
 
 
+def test_reward_kernel_auto_is_recorded_resolved(monkeypatch):
+    # the run's config.yaml names the kernel that ran, so a resume on another CPU keeps it
+    from torchrl_sors.modules.onednn_kernel import onednn_available
+
+    for capability, fp32_kernel in (("AVX512", "onednn" if onednn_available() else "autograd"), ("AVX2", "autograd")):
+        monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda c=capability: c)
+        assert tiny_config().reward.kernel == fp32_kernel
+        assert tiny_config(device="cuda").reward.kernel == "autograd"
+        cfg = tiny_config()
+        cfg.reward.kernel = "onednn"
+        assert apply_preset(cfg).reward.kernel == "onednn"  # asked for, kept
+    assert RewardConfig().kernel == "auto"
+
+
 def test_reward_precision_auto_resolves_from_the_cpu(monkeypatch):
     from torchrl_sors.modules import onednn_kernel
 

@@ -391,6 +391,10 @@ def apply_preset(cfg: TrainConfig) -> TrainConfig:
 
         native = cfg.device == "cpu" and native_bf16_matmul()
         cfg.reward.precision = "bf16" if native and onednn_available("bf16") else "fp32"
+    if cfg.reward.kernel == "auto":  # recorded resolved too: a run resumed on another CPU keeps its kernel
+        from torchrl_sors.modules.step_rewards import resolve_kernel
+
+        cfg.reward.kernel = resolve_kernel("auto", cfg.reward.precision, cfg.device)
     return cfg
 
 

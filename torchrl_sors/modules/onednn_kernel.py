@@ -32,7 +32,7 @@ from typing import Literal
 import torch
 from torch.autograd.function import once_differentiable
 
-__all__ = ["onednn_available", "onednn_member_rewards"]
+__all__ = ["fused_tanh_is_fast", "onednn_available", "onednn_member_rewards"]
 
 Precision = Literal["fp32", "bf16"]
 _DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
@@ -58,6 +58,15 @@ def native_bf16_matmul() -> bool:
     return bool(getattr(cpu, "_is_amx_tile_supported", lambda: False)()) or bool(
         getattr(cpu, "_is_avx512_bf16_supported", lambda: False)()
     )
+
+
+def fused_tanh_is_fast() -> bool:
+    """Whether this CPU runs oneDNN's fused linear + tanh faster than separate products and ATen's
+    tanh in fp32: where PyTorch dispatches AVX-512 kernels. On an AVX2-only CPU (AMD EPYC, 1 thread)
+    the fused tanh costs ~9 ns per element against ATen's 5, and the plain autograd path took 586 /
+    160 / 57 ms per released-net step of 1000 / 300 / 100-step episodes against oneDNN's 596 / 183 /
+    65; on an AVX-512 Xeon oneDNN took 140.9 against 224.4 ms at 1000 steps."""
+    return torch.backends.cpu.get_cpu_capability().startswith("AVX512")
 
 
 def onednn_available(precision: Precision = "fp32") -> bool:

@@ -13,7 +13,7 @@ from typing import Literal
 import torch
 from tensordict import TensorDictBase
 
-from torchrl_sors.modules.onednn_kernel import onednn_available, onednn_member_rewards
+from torchrl_sors.modules.onednn_kernel import fused_tanh_is_fast, onednn_available, onednn_member_rewards
 
 __all__ = [
     "KERNELS",
@@ -118,7 +118,8 @@ def resolve_kernel(
     kernel: Kernel = "auto", precision: Literal["fp32", "bf16"] = "fp32", device: torch.device | str = "cpu"
 ) -> Kernel:
     """The kernel a :class:`~torchrl_sors.RewardEnsemble` runs with on ``device``: ``kernel`` itself, or for
-    "auto", "onednn" on a CPU whose PyTorch has it at ``precision``, "autograd" elsewhere.
+    "auto", "onednn" on a CPU whose PyTorch has it at ``precision`` (in fp32 only where PyTorch runs
+    AVX-512 kernels, :func:`~torchrl_sors.modules.onednn_kernel.fused_tanh_is_fast`), "autograd" elsewhere.
 
     Examples:
         >>> resolve_kernel("auto", device="cuda")
@@ -128,9 +129,10 @@ def resolve_kernel(
     """
     if kernel != "auto":
         return kernel
-    if torch.device(device).type != "cpu":
+    if torch.device(device).type != "cpu" or not onednn_available(precision):
         return "autograd"
-    return "onednn" if onednn_available(precision) else "autograd"
+    # bf16 is fast only on bf16 matrix units (AMX, AVX512-BF16), which come with AVX-512
+    return "onednn" if precision == "bf16" or fused_tanh_is_fast() else "autograd"
 
 
 def kernel_member_rewards(

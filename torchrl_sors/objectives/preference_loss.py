@@ -103,7 +103,8 @@ class PreferenceLoss(LossModule):
             with tanh fused in and a hand-written backward (CPU). "autograd": the plain module
             (``torch.autocast`` for bf16). Both compute the same values in fp32 (to float summation
             order). "auto" (default) takes "onednn" on a CPU whose PyTorch has it at ``precision``
-            and "autograd" elsewhere.
+            and, in fp32, runs AVX-512 kernels (oneDNN's fused tanh is slower than ATen's on AVX2);
+            "autograd" elsewhere.
         check_finite (bool): raise ``FloatingPointError`` on a non-finite loss. Defaults to True.
         check_inputs (bool): refuse (``ValueError``) a sample that is not whole pairs (groups) of
             episodes: ids with gaps or beyond ``num_episodes``, an episode split into several
