@@ -40,6 +40,25 @@ def test_each_episode_gives_k_distinct_steps_in_time_order_with_its_scale(hopper
     assert (sample["episode_return"] > 0).all()  # labels still from the whole episode's sparse return
 
 
+def test_every_step_of_an_episode_is_drawn_equally_often():
+    from torchrl_sors.data._episode_layout import _subset_steps
+
+    length = torch.tensor([7, 3, 12, 1])  # K=4: the 3- and 1-step episodes give all their steps
+    gen, draws = torch.Generator().manual_seed(0), 4000
+    counts = torch.zeros(4, 12)
+    for _ in range(draws):
+        episode_id, step, size = _subset_steps(length, 4, gen, "cpu")
+        assert torch.equal(size, torch.tensor([4, 3, 4, 1]))
+        assert torch.equal(torch.bincount(episode_id, minlength=4), size)
+        assert (step < length[episode_id]).all()
+        counts.index_put_((episode_id, step), torch.ones(len(step)), accumulate=True)
+    for e, T in enumerate(length.tolist()):
+        p = min(4, T) / T  # each step's chance to be in the subset
+        sd = (draws * p * (1 - p)) ** 0.5
+        assert ((counts[e, :T] - draws * p).abs() <= 4 * sd + 1e-9).all(), (e, counts[e, :T])
+        assert (counts[e, T:] == 0).all()
+
+
 def test_a_k_above_every_length_gives_the_whole_episodes_and_the_same_loss(hopper_steps):
     net = RewardEnsemble(11 + 3, num_members=2)
     samples = []
