@@ -20,7 +20,8 @@ The whole-batch activations are 5 MB arrays per member and layer in bf16; their 
 costs page faults unless freed memory is kept by the allocator (see :mod:`torchrl_sors.trainer.malloc`).
 ``_linear_pointwise`` is an internal op of PyTorch's oneDNN backend, not a public API:
 :func:`onednn_available` checks for it, and ``PreferenceLoss(kernel="auto")`` falls back to
-autograd where it is missing; the tests check the kernel against autograd.
+autograd where it is missing, and in fp32 on CPUs without AVX-512 (:func:`fused_tanh_is_fast`);
+the tests check the kernel against autograd.
 """
 
 from __future__ import annotations
