@@ -48,13 +48,10 @@ reproduce-hopper: setup
 	$(PY) -m torchrl_sors.plot $(HOPPER_100K)/runs --ema 0.6 --steps 25000,50000,75000,100000 \
 		--out $(HOPPER_100K)/figure.png --table $(HOPPER_100K)/table.md
 
-# Issue 12's lines beside those: RRD and IRCR with SAC, SORS with TD3, 3 seeds each at 100k, then the
-# figure and table of every line in runs/ (about 60 min on a 2-core machine).
+# Issue 12's lines beside those: RRD and IRCR with SAC, 3 seeds each at 100k, then the figure and
+# table of every line in runs/ (RRD 11-19 min and IRCR 6 min a run, two at a time). TD3: reproduce-hopper-td3.
 reproduce-hopper-toolkit: setup
 	$(PY) -m torchrl_sors.train -m seed=0,1,2 reward=rrd,ircr agent=sac +env=hopper total_steps=100000 \
-		checkpoint_interval=10000 logger.wandb=disabled logger.progress=false hydra.sweep.dir=$(HOPPER_100K)/runs \
-		'hydra.sweep.subdir=$${sors_run_name:_}'
-	$(PY) -m torchrl_sors.train -m seed=0,1,2 reward=sors agent=td3 +env=hopper total_steps=100000 \
 		checkpoint_interval=10000 logger.wandb=disabled logger.progress=false hydra.sweep.dir=$(HOPPER_100K)/runs \
 		'hydra.sweep.subdir=$${sors_run_name:_}'
 	$(PY) -m torchrl_sors.plot $(HOPPER_100K)/runs --ema 0.6 --steps 25000,50000,75000,100000 \
@@ -62,7 +59,7 @@ reproduce-hopper-toolkit: setup
 
 # Issue 22: TD3 with its own baseline on Hopper 100k, after the TD3 fixes and with the compiled TD3
 # update: SORS + TD3 and TD3 on the delayed reward (hopper_delayed_td3_seedN), seeds 0-2, into
-# runs_td3/ (the runs/hopper_sors_td3_* there predate the fixes), then one figure of both folders.
+# runs_td3/ (14-27 min a run on the AMD EPYC), then one figure beside SORS + SAC and SAC-delayed from runs/.
 reproduce-hopper-td3: setup
 	$(PY) -m torchrl_sors.train -m seed=0,1,2 reward=sors,delayed agent=td3 +env=hopper total_steps=100000 \
 		num_threads=1 checkpoint_interval=10000 logger.wandb=disabled logger.progress=false \

@@ -1,9 +1,0 @@
-- +env=hopper
-- reward=sors
-- agent=td3
-- seed=2
-- total_steps=100000
-- num_threads=1
-- checkpoint_interval=10000
-- logger.wandb=disabled
-- logger.progress=false
