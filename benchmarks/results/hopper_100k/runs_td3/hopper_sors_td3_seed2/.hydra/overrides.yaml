@@ -1,0 +1,9 @@
+- seed=2
+- reward=sors
+- agent=td3
+- +env=hopper
+- total_steps=100000
+- num_threads=1
+- checkpoint_interval=10000
+- logger.wandb=disabled
+- logger.progress=False
