@@ -386,15 +386,13 @@ def apply_preset(cfg: TrainConfig) -> TrainConfig:
         cfg.warmup_policy = "policy" if released and cfg.agent.name != Agent.td3 else "random"
     if cfg.buffer_size is None:
         cfg.buffer_size = cfg.total_steps
-    if cfg.reward.precision == "auto":  # recorded resolved in the run's config.yaml
-        from torchrl_sors.modules.onednn_kernel import native_bf16_matmul, onednn_available
+    from torchrl_sors.modules.onednn_kernel import native_bf16_matmul, onednn_available  # torch loads here
+    from torchrl_sors.modules.step_rewards import resolve_kernel
 
-        native = cfg.device == "cpu" and native_bf16_matmul()
-        cfg.reward.precision = "bf16" if native and onednn_available("bf16") else "fp32"
-    if cfg.reward.kernel == "auto":  # recorded resolved too: a run resumed on another CPU keeps its kernel
-        from torchrl_sors.modules.step_rewards import resolve_kernel
-
-        cfg.reward.kernel = resolve_kernel("auto", cfg.reward.precision, cfg.device)
+    if cfg.reward.precision == "auto":  # both resolved into the run's config.yaml: a resume keeps them
+        native = cfg.device == "cpu" and native_bf16_matmul() and onednn_available("bf16")
+        cfg.reward.precision = "bf16" if native else "fp32"
+    cfg.reward.kernel = resolve_kernel(cfg.reward.kernel, cfg.reward.precision, cfg.device)
     return cfg
 
 
