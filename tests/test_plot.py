@@ -62,6 +62,16 @@ def test_load_runs_skips_run_without_evaluations(tmp_path):
         assert [r.seed for r in load_runs([tmp_path])] == [0]
 
 
+def test_load_runs_warns_of_a_run_short_of_its_total_steps(tmp_path):
+    for seed, rows in enumerate([[(1000, 1.0), (2000, 2.0)], [(1000, 1.0)]]):
+        write_run(tmp_path / str(seed), "hopper", "sac", seed, rows)
+        with (tmp_path / str(seed) / "config.yaml").open("a") as f:
+            f.write("total_steps: 2000\n")
+    with pytest.warns(UserWarning, match=r"1 is unfinished: its last evaluation is at step 1000 of total_steps=2000"):
+        runs = load_runs([tmp_path])
+    assert [r.seed for r in runs] == [0, 1]  # still loaded: the tables' "at or before" reads it
+
+
 def test_aggregate_shared_steps(runs):
     agg = aggregate(runs)
     assert list(agg) == [("hopper", "sors"), ("hopper", "sac"), ("walker", "sors"), ("walker", "sac_dense")]

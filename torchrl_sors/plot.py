@@ -95,7 +95,8 @@ def _read_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def load_runs(paths) -> list[Run]:
-    """Finds and loads every run directory at or below ``paths`` (runs without any evaluation are skipped)."""
+    """Finds and loads every run directory at or below ``paths`` (runs without any evaluation are skipped;
+    a run whose last evaluation is short of its ``total_steps`` is loaded with a warning)."""
     dirs = set()
     for root in map(Path, paths):
         dirs.update(c.parent.resolve() for c in [root / "config.yaml", *root.rglob("config.yaml")] if c.is_file())
@@ -113,6 +114,13 @@ def load_runs(paths) -> list[Run]:
         if len(steps) == 0:
             warnings.warn(f"skipping {d}: no evaluations in {CSV} yet", stacklevel=2)
             continue
+        total = OmegaConf.select(cfg, "total_steps", default=None)
+        if total is not None and steps[-1] < total:  # e.g. a sweep stopped mid-run: say so, tables still read it
+            warnings.warn(
+                f"{d} is unfinished: its last evaluation is at step {steps[-1]} of total_steps={total}; "
+                "a table at a later step reads that evaluation",
+                stacklevel=2,
+            )
         runs.append(Run(str(meta["env.name"]), str(meta["method"]), int(meta["seed"]), steps, returns, d))
     return runs
 
