@@ -391,3 +391,19 @@ def test_reward_precision_auto_resolves_from_the_cpu(monkeypatch):
     assert RewardConfig().precision == "auto"
     with pytest.raises(ValueError, match="reward.precision='fp16'; expected fp32, bf16 or auto"):
         RewardConfig(precision="fp16")
+
+
+def test_a_fresh_start_over_an_attempt_killed_before_its_first_checkpoint_logs_each_step_once(tmp_path):
+    """The CSVs of a first attempt killed before any checkpoint (here: its step-0 evaluation and one
+    counter row) are dropped when the run starts again in that directory, not appended to."""
+    scalars = tmp_path / "logs" / "scalars"
+    (scalars / "eval").mkdir(parents=True)
+    (scalars / "counters").mkdir()
+    (scalars / "eval" / "true_return.csv").write_text("0,-123.0\n")
+    (scalars / "counters" / "agent_updates.csv").write_text("250,9.0\n")
+    Trainer(tiny_config(), tmp_path).train()
+    rows = [row.split(",") for row in (scalars / "eval" / "true_return.csv").read_text().split()]
+    assert [int(step) for step, _ in rows] == [0, 500, 1000]
+    assert float(rows[0][1]) != -123.0
+    steps = [int(row.split(",")[0]) for row in (scalars / "counters" / "agent_updates.csv").read_text().split()]
+    assert steps == sorted(set(steps)) and steps[0] >= 500  # one row a step, the stale 250 gone

@@ -186,7 +186,8 @@ def to_device(state, device: torch.device):
 
 
 def truncate_logs(scalars_dir: Path, step: int) -> None:
-    """Drops CSV rows logged after ``step`` (by a run killed after its last checkpoint)."""
+    """Drops CSV rows logged after ``step`` (by a run killed after its last checkpoint); ``step=-1``
+    drops every row (a fresh start in the directory of an attempt killed before its first one)."""
     for path in Path(scalars_dir).rglob("*.csv"):
         rows = path.read_text().splitlines()
         kept = [row for row in rows if row and int(row.split(",", 1)[0]) <= step]

@@ -12,10 +12,11 @@ from torchrl_sors.trainer.checkpoint import truncate_logs
 __all__ = ["close_loggers", "make_loggers"]
 
 
-def make_loggers(cfg, run_dir: Path, *, env_steps: int, wandb_id: str) -> list:
+def make_loggers(cfg, run_dir: Path, *, env_steps: int, wandb_id: str, resumed: bool) -> list:
     """TorchRL's loggers named by ``logger.backends`` (csv always), all appending to this run's
-    directory; a resumed run drops (CSV) or hides (TensorBoard) what was logged after its checkpoint."""
-    truncate_logs(Path(run_dir) / "logs" / "scalars", env_steps)  # resumed: drop rows after it
+    directory; a resumed run drops (CSV) or hides (TensorBoard) what was logged after its checkpoint,
+    and a fresh run drops every CSV row of an attempt killed before its first checkpoint."""
+    truncate_logs(Path(run_dir) / "logs" / "scalars", env_steps if resumed else -1)
     run_cfg, cfg, run_dir = cfg, cfg.logger, Path(run_dir)
     loggers = []
     for backend in cfg.active_backends:
@@ -32,13 +33,14 @@ def make_loggers(cfg, run_dir: Path, *, env_steps: int, wandb_id: str) -> list:
             loggers.append(get_logger("wandb", str(run_dir), run_dir.name, wandb_kwargs=wandb_kwargs))
         elif backend == "tensorboard":  # RUN_DIR/tensorboard/: one event file per session
             logger = get_logger("tensorboard", str(run_dir), "tensorboard")
-            if env_steps:  # resumed: what SummaryWriter(purge_step=...) writes, which
-                # TorchRL's logger does not pass: a session start after the checkpoint step,
-                # from which TensorBoard's readers drop the events of earlier sessions
-                from tensorboard.compat.proto.event_pb2 import Event, SessionLog
+            # What SummaryWriter(purge_step=...) writes, which TorchRL's logger does not pass: a
+            # session start after the checkpoint step (at 0 for a fresh run), from which
+            # TensorBoard's readers drop the events of earlier sessions.
+            from tensorboard.compat.proto.event_pb2 import Event, SessionLog
 
-                start = SessionLog(status=SessionLog.START)
-                logger.experiment.file_writer.add_event(Event(step=env_steps + 1, session_log=start))
+            start = SessionLog(status=SessionLog.START)
+            purge_step = env_steps + 1 if resumed else 0
+            logger.experiment.file_writer.add_event(Event(step=purge_step, session_log=start))
             loggers.append(logger)
         elif backend == "mlflow":
             # Built directly, not through get_logger: get_logger points MLflow at a file store,

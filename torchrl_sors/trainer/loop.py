@@ -107,7 +107,9 @@ class Trainer:
                     f"the checkpoint {found[0].name} is at env step {self.env_steps}, past total_steps="
                     f"{cfg.total_steps}; pass total_steps >= {self.env_steps} to continue the run."
                 )
-        self.loggers = make_loggers(cfg, self.run_dir, env_steps=self.env_steps, wandb_id=self.wandb_id)
+        self.loggers = make_loggers(
+            cfg, self.run_dir, env_steps=self.env_steps, wandb_id=self.wandb_id, resumed=found is not None
+        )
 
     @property
     def agent_updates(self) -> int:
