@@ -142,3 +142,21 @@ def test_issue19_item15_mlflow_backend_logs_the_runs_metrics_to_a_store_mlflow_r
     assert [s for s, _ in logged] == [s for s, _ in csv] == [0, 500, 1000]
     assert [v for _, v in logged] == pytest.approx([v for _, v in csv], rel=1e-5)
     assert run.info.status == "FINISHED"
+
+
+def test_a_fresh_start_hides_the_tensorboard_events_of_an_attempt_killed_before_its_first_checkpoint(tmp_path):
+    """TensorBoard's reader shows each step once: the earlier attempt's step-0 value is hidden."""
+    import time
+
+    from torchrl_sors.trainer.loggers import close_loggers, make_loggers
+
+    cfg = tiny_config()
+    cfg.logger.backends = ["csv", "tensorboard"]
+    for value in (-123.0, 7.0):  # the killed attempt, then the fresh start (no checkpoint: resumed=False)
+        loggers = make_loggers(cfg, tmp_path, env_steps=0, wandb_id="x", resumed=False)
+        for logger in loggers:
+            logger.log_scalar("eval/true_return", value, step=0)
+        close_loggers(loggers)
+        time.sleep(1.1)  # one event file per second: the second session must not overwrite the first
+    assert len(list((tmp_path / "tensorboard").rglob("events.*"))) == 2
+    assert tensorboard_scalars(tmp_path, "eval/true_return") == [(0, 7.0)]
