@@ -1,0 +1,9 @@
+- seed=4
+- algo=sors
+- +env=halfcheetah
+- total_steps=200000
+- num_threads=1
+- checkpoint_interval=10000
+- logger.wandb=disabled
+- logger.progress=False
+- reward.precision=fp32
