@@ -51,6 +51,16 @@ def test_table_normalises_by_the_two_baselines_and_compares_sors_with_sac_delaye
     assert rows["all envs"].startswith("| all envs | 0.75 [")
 
 
+def test_each_envs_probability_of_improvement_uses_all_its_seeds_the_aggregate_the_common_ones():
+    five = {"sors": np.array([0.0, 0, 0, 10, 10]), "sac": np.ones(5), "sac_dense": np.full(5, 20.0)}
+    three = {k: np.array(v, dtype=float) for k, v in SCORES["hopper"].items()}
+    text = aggregate_table({"halfcheetah": five, "hopper": three}, reps=200)
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in text.splitlines() if line.startswith("| ")}
+    assert rows["halfcheetah"].startswith("| halfcheetah | 0.40 [")  # 2 of 5 SORS seeds beat every SAC seed
+    assert "all envs on 3 each" in text and "seeds 3 per env" in text
+    assert rows["all envs"].startswith("| all envs | 0.50 [")  # halfcheetah's lowest 3: 0; hopper: 1
+
+
 def test_cli_writes_the_table_and_refuses_a_bad_step(root, tmp_path, capsys):
     out = tmp_path / "stats.md"
     main([str(root), "--at", "hopper=2000,walker2d=4000", "--reps", "100", "--out", str(out)])

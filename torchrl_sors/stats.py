@@ -12,9 +12,9 @@ with a 95 % stratified-bootstrap confidence interval. Scores are then normalised
 ``(x - mean SAC-delayed) / (mean SAC-dense - mean SAC-delayed)``: SAC on the dense reward is 1, SAC
 on the delayed reward 0 (the SORS paper's two baselines; "human-normalised" in rliable's terms).
 Over the envs that have both baselines: IQM, mean and median of the normalised scores with CIs,
-and the probability of improvement P(SORS > SAC-delayed) per env and overall with its CI. The
-aggregate needs as many runs per env: it takes the lowest ``n`` seeds of each env, ``n`` the
-fewest any env has, and says so. Needs the ``stats`` extra (rliable).
+and the probability of improvement P(SORS > SAC-delayed) per env (on all of its seeds) and overall
+with its CI. The aggregates need as many runs per env: they take the lowest ``n`` seeds of each env,
+``n`` the fewest any env has, and say so. Needs the ``stats`` extra (rliable).
 """
 
 from __future__ import annotations
@@ -103,8 +103,11 @@ def aggregate_table(scores: dict[str, dict[str, np.ndarray]], *, reps: int = 200
     for method in METHODS:
         cells = [_ci(point[method][i], interval[method][:, i]) for i in range(3)]
         lines.append(f"| {LABELS[method]} | " + " | ".join(cells) + " |")
-    lines += ["", "| P(SORS > SAC-delayed) | point [95 % CI] |", "|---|---|"]
-    pairs = {env: (normalised["sors"][:, [i]], normalised["sac"][:, [i]]) for i, env in enumerate(envs)}
+    # Per env on all of its seeds (an ordering of raw scores: no normalisation needed); over all envs
+    # on the lowest n of each, as the aggregates above.
+    lines += ["", f"| P(SORS > SAC-delayed): per env on all its seeds, all envs on {n} each | point [95 % CI] |"]
+    lines.append("|---|---|")
+    pairs = {env: (scores[env]["sors"][:, None], scores[env]["sac"][:, None]) for env in envs}
     pairs["all envs"] = (normalised["sors"], normalised["sac"])
     for name, pair in pairs.items():
         point, interval = rly.get_interval_estimates(
