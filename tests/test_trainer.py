@@ -363,8 +363,12 @@ def test_sors_trains_and_resumes_on_cuda(tmp_path):
 
 def test_reward_kernel_auto_is_recorded_resolved(monkeypatch):
     # the run's config.yaml names the kernel that ran, so a resume on another CPU keeps it
+    from torchrl_sors.modules import onednn_kernel
     from torchrl_sors.modules.onednn_kernel import onednn_available
 
+    # precision=auto is fp32 on a CPU without bf16 units; on one with them (AVX512-BF16) it is bf16,
+    # which takes oneDNN whatever the capability: pin the CPU's bf16 answer so the fp32 rule is tested
+    monkeypatch.setattr(onednn_kernel, "native_bf16_matmul", lambda: False)
     for capability, fp32_kernel in (("AVX512", "onednn" if onednn_available() else "autograd"), ("AVX2", "autograd")):
         monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda c=capability: c)
         assert tiny_config().reward.kernel == fp32_kernel
