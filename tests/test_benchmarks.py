@@ -96,3 +96,14 @@ def test_agent_update_benchmark_times_td3_compiled_against_torchrls_eager_loss()
     out = run("agent_update.py", "--agent", "td3", "--updates", "6")
     assert "td3 compile (first calls)" in out and "td3 compiled:" in out and "td3 eager:" in out
     assert "td3 ratio eager / compiled" in out
+
+
+def test_env_check_reports_the_v5_task_and_a_delay_that_keeps_every_episodes_return():
+    out = run("env_check.py", "--envs", "humanoid", "--episodes", "2", "--steps", "200")
+    assert "Humanoid-v5: obs 348, act 17, max episode steps 1000, delay 20" in out
+    assert "'cfrc_ext': 78" in out and "random actions, 2 episodes" in out
+    gap = float(out.rsplit("episode return ", 1)[1].split()[0])
+    assert gap < 1e-3
+    bad = [sys.executable, str(BENCH / "env_check.py"), "--envs", "hoper"]
+    fail = subprocess.run(bad, capture_output=True, text=True)
+    assert fail.returncode != 0 and "'hoper'" in fail.stderr and "'hopper'" in fail.stderr
