@@ -68,3 +68,17 @@ def test_cli_writes_the_table_and_refuses_a_bad_step(root, tmp_path, capsys):
     with pytest.raises(SystemExit):
         main([str(root), "--at", "hopper"])
     assert "need ENV=STEP" in capsys.readouterr().err
+
+
+def test_the_table_is_the_same_on_every_call_and_leaves_numpys_global_stream_alone(root):
+    # rliable draws its resampling indices from NumPy's global RNG: the table must not depend on it
+    scores = env_scores(load_runs([root]), AT)
+    np.random.seed(1)
+    first = aggregate_table(scores, reps=200)
+    after = np.random.random()
+    np.random.seed(2)
+    assert aggregate_table(scores, reps=200) == first
+    np.random.seed(1)
+    aggregate_table(scores, reps=200)
+    assert np.random.random() == after
+    assert aggregate_table(scores, reps=200, seed=1) != first  # the seed is what picks the stream

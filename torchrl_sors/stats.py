@@ -60,8 +60,17 @@ def aggregate_table(scores: dict[str, dict[str, np.ndarray]], *, reps: int = 200
     # arch, under rliable, warns on every interval that its RandomState argument will change
     warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
 
-    def rng():  # every interval from the same bootstrap stream: the table is reproducible
-        return np.random.RandomState(seed)
+    def estimates(scores, func):
+        # Every interval from the same bootstrap stream, so the table is reproducible. rliable 1.2
+        # draws its resampling indices from NumPy's global RNG (``np.random.choice`` in
+        # ``StratifiedBootstrap.update_indices``) whatever ``random_state`` says, so the global
+        # stream is seeded here too and restored afterwards.
+        state = np.random.get_state()
+        np.random.seed(seed)
+        try:
+            return rly.get_interval_estimates(scores, func, reps=reps, random_state=np.random.RandomState(seed))
+        finally:
+            np.random.set_state(state)
 
     def iqm(x):
         return np.array([metrics.aggregate_iqm(x)])
@@ -72,7 +81,7 @@ def aggregate_table(scores: dict[str, dict[str, np.ndarray]], *, reps: int = 200
             if method not in scores[env]:
                 continue
             x = scores[env][method]
-            point, interval = rly.get_interval_estimates({method: x[:, None]}, iqm, reps=reps, random_state=rng())
+            point, interval = estimates({method: x[:, None]}, iqm)
             cells = [env, LABELS[method], str(len(x)), f"{x.mean():.1f} ± {x.std():.1f}", ""]
             cells[-1] = f"{point[method][0]:.1f} [{interval[method][0, 0]:.1f}, {interval[method][1, 0]:.1f}]"
             lines.append("| " + " | ".join(cells) + " |")
@@ -91,7 +100,7 @@ def aggregate_table(scores: dict[str, dict[str, np.ndarray]], *, reps: int = 200
     def summary(x):
         return np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x), metrics.aggregate_median(x)])
 
-    point, interval = rly.get_interval_estimates(normalised, summary, reps=reps, random_state=rng())
+    point, interval = estimates(normalised, summary)
     lines += [
         "",
         f"Normalised (SAC-delayed = 0, SAC-dense = 1; their means per env) over {', '.join(envs)}, "
@@ -110,9 +119,7 @@ def aggregate_table(scores: dict[str, dict[str, np.ndarray]], *, reps: int = 200
     pairs = {env: (scores[env]["sors"][:, None], scores[env]["sac"][:, None]) for env in envs}
     pairs["all envs"] = (normalised["sors"], normalised["sac"])
     for name, pair in pairs.items():
-        point, interval = rly.get_interval_estimates(
-            {name: pair}, metrics.probability_of_improvement, reps=reps, random_state=rng()
-        )
+        point, interval = estimates({name: pair}, metrics.probability_of_improvement)
         lines.append(f"| {name} | {_ci(float(point[name]), interval[name].reshape(-1))} |")
     return "\n".join(lines) + "\n"
 
