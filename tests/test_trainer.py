@@ -287,7 +287,7 @@ def test_resume_round_trip_restores_every_piece_and_continues_identically(tmp_pa
     _assert_same(rng_state(), saved["rng"], "rng")  # torch, numpy and python generators restored
     got = second.state_dict()
     for state in (expected, got):
-        state.pop("wall"), state.pop("rng")
+        state.pop("wall"), state.pop("rng"), state.pop("phase_times")
     _assert_same(expected, got)
     assert torch.equal(second.agent.loss.log_alpha, first.agent.loss.log_alpha)  # the temperature
     if concurrent:
@@ -411,3 +411,36 @@ def test_a_fresh_start_over_an_attempt_killed_before_its_first_checkpoint_logs_e
     assert float(rows[0][1]) != -123.0
     steps = [int(row.split(",")[0]) for row in (scalars / "counters" / "agent_updates.csv").read_text().split()]
     assert steps == sorted(set(steps)) and steps[0] >= 500  # one row a step, the stale 250 gone
+
+
+def test_phase_times_count_the_whole_run_across_a_resume_and_each_run_of_a_process_from_zero(tmp_path):
+    """``time/<phase>`` is the run's seconds so far, like ``time/wall``: a resumed run goes on from
+    its checkpoint's count, and a second run in the same process (a Hydra multirun's next job)
+    starts its own count instead of adding the first run's."""
+    from torchrl._utils import timeit
+
+    def reward_seconds(run_dir):
+        rows = (run_dir / "logs" / "scalars" / "time" / "reward_update.csv").read_text().split()
+        return [(int(step), float(value)) for step, value in (row.split(",") for row in rows)]
+
+    first = Trainer(tiny_config(), tmp_path / "a")
+    first.train()
+    first.reward.learner.close()
+    before = reward_seconds(tmp_path / "a")
+    assert before[-1][0] == 1000 and before[-1][1] > 0
+
+    timeit.reset()  # what a resume in a new process starts from
+    longer = tiny_config()
+    longer.total_steps = 2000
+    resumed = Trainer(longer, tmp_path / "a")  # continues from the checkpoint at step 1000
+    resumed.train()
+    resumed.reward.learner.close()
+    after = reward_seconds(tmp_path / "a")
+    assert after[: len(before)] == before and after[-1][0] == 2000
+    seconds = [value for _, value in after]
+    assert seconds == sorted(seconds) and seconds[-1] > before[-1][1]  # no drop back to 0 at the resume
+
+    other = Trainer(tiny_config(), tmp_path / "b")  # the next run in this process: 2 reward rounds, not 4
+    other.train()
+    other.reward.learner.close()
+    assert reward_seconds(tmp_path / "b")[-1][1] < after[-1][1]

@@ -94,6 +94,10 @@ class Trainer:
         self.env_steps = self.episodes = 0
         self.wall_before = 0.0  # training seconds of earlier sessions of a resumed run
         self._wall_start = time.perf_counter()
+        # TorchRL's timeit is process-wide: a Hydra multirun's jobs share it, so each run starts its own
+        # count; a resumed run adds the seconds its checkpoint recorded per phase.
+        timeit.reset()
+        self.phase_times_before: dict[str, float] = {}
         self.wandb_id = uuid.uuid4().hex[:8]
         self.stop_signal: int | None = None  # set by a signal handler: checkpoint and stop
         self._train_returns: list[tuple[float, float]] = []
@@ -237,12 +241,19 @@ class Trainer:
             }
         )
         metrics.update(self.reward.counters())
-        metrics.update({f"time/{k}": v for k, v in timeit.todict(percall=False).items()})
+        metrics.update({f"time/{k}": v for k, v in self._phase_times().items()})
         metrics["time/wall"] = self._wall()
         self._log(metrics)
 
     def _wall(self) -> float:
         return self.wall_before + time.perf_counter() - self._wall_start
+
+    def _phase_times(self) -> dict[str, float]:
+        """Seconds spent per timed phase over the whole run, earlier starts of a resumed run included."""
+        times = dict(self.phase_times_before)
+        for phase, seconds in timeit.todict(percall=False).items():
+            times[phase] = times.get(phase, 0.0) + seconds
+        return times
 
     def _log(self, metrics: dict[str, float]) -> None:
         for logger in self.loggers:
@@ -262,6 +273,7 @@ class Trainer:
             "env_id": cfg.env.id,
             "wandb_id": self.wandb_id,
             "wall": self._wall(),
+            "phase_times": self._phase_times(),
             "replay_buffer": self.agent_rb.state_dict(),
             "rng": rng_state(),
             "eval_env_rng": env_rng_state(self.eval_env),  # evaluation after a resume as without one
@@ -289,6 +301,7 @@ class Trainer:
         self.agent.updates = state.get("agent_updates", state.get("sac_updates"))  # earlier: sac_updates
         self.reward.updates = state["reward_updates"]
         self.wall_before = state.get("wall", 0.0)
+        self.phase_times_before = dict(state.get("phase_times", {}))  # absent from earlier checkpoints
         self.agent.load_checkpoint_state(state)
         # Checkpoints load on the CPU; the stored transitions go back to the storage's device.
         rb_state = dict(state["replay_buffer"])
