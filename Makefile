@@ -77,11 +77,11 @@ reproduce-hopper-td3: setup
 # seeds 0-2 at 200k beside the committed whole-episode runs; the plot shows both (sors_kK a line of its own).
 K ?= 100
 # rliable's IQM, bootstrap CIs and probability of improvement over the committed reproductions
-STATS_AT := hopper=100000,walker2d=200000,halfcheetah=200000,humanoid=200000,swimmer=200000
+STATS_AT := hopper=100000,walker2d=200000,halfcheetah=200000,humanoid=200000,swimmer=200000,ant=200000
 stats: setup
 	$(PY) -m torchrl_sors.stats $(HOPPER_100K)/runs benchmarks/results/walker2d_200k/runs \
 		benchmarks/results/halfcheetah_200k/runs benchmarks/results/humanoid_200k/runs \
-		benchmarks/results/swimmer_200k/runs --at $(STATS_AT) \
+		benchmarks/results/swimmer_200k/runs benchmarks/results/ant_200k/runs --at $(STATS_AT) \
 		--out benchmarks/results/stats.md
 
 reproduce-halfcheetah-k: setup
