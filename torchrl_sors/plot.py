@@ -17,7 +17,9 @@ evaluation at or before that step ("n/a" if some seed has none); by default, at 
 ``--paper`` adds a second table: SORS and SAC (delayed, dense) beside the paper's values, with the ratio SORS /
 SAC-delayed. ``--details`` adds each seed's value at ``--steps`` and, per run that learned a reward (SORS or RRD),
 its diagnostics over the run (pair accuracy, SORS only; Kendall tau; the learned reward's scale) and its wall time,
-read from the same ``logs/scalars``.
+read from the same ``logs/scalars``; it also prints (not into the table file) per run the commit(s) and CPU(s) it ran
+on and how each start stopped, read from ``provenance.jsonl`` ("MIXED: 2 commits" where a resumed run changed code
+or machine; see docs/run_directory.md, "Provenance").
 """
 
 from __future__ import annotations
@@ -34,9 +36,11 @@ from omegaconf import OmegaConf
 
 from torchrl_sors.config import run_label
 from torchrl_sors.paper_results import PAPER
+from torchrl_sors.trainer.provenance import describe, read_provenance
 
 __all__ = [
-    "Run", "load_runs", "aggregate", "table", "comparison", "per_seed", "diagnostics", "line_colors", "plot", "main",
+    "Run", "load_runs", "aggregate", "table", "comparison", "per_seed", "diagnostics", "provenance", "line_colors",
+    "plot", "main",
 ]  # fmt: skip
 
 CSV = Path("logs", "scalars", "eval", "true_return.csv")
@@ -280,6 +284,19 @@ def diagnostics(runs) -> str:
     return "\n".join(lines) + "\n"
 
 
+def provenance(runs) -> str:
+    """Markdown table, one row per run: the commit(s) and CPU(s) it ran on and each start's end, from its
+    ``provenance.jsonl`` (:func:`~torchrl_sors.trainer.provenance.describe`; "MIXED: N commits" / "MIXED: N CPUs"
+    where one run has several, "no provenance record ..." for a run made before the file existed)."""
+    lines = ["| env | method | seed | commit | CPU | starts |", "|---|---|---|---|---|---|"]
+    for (env, method), group in _groups(runs).items():
+        for run in sorted(group, key=lambda r: r.seed):
+            cells = describe(read_provenance(run.path))
+            row = [env, LABELS.get(method, method), str(run.seed), cells["commit"], cells["cpu"], cells["starts"]]
+            lines.append("| " + " | ".join(c.replace("|", "/") for c in row) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def plot(runs, out, *, ema: float = 0.0) -> Path:
     """Draws one panel per env (mean +- std over seeds per method) and saves it to ``out`` with the Agg backend."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -343,7 +360,9 @@ def main(argv=None) -> None:
         "--paper", action="store_true", help="also the comparison with the paper's values (needs --steps)"
     )
     parser.add_argument(
-        "--details", action="store_true", help="also each seed's values and the reward diagnostics (needs --steps)"
+        "--details",
+        action="store_true",
+        help="also each seed's values, the reward diagnostics and provenance (needs --steps)",
     )
     args = parser.parse_args(argv)
     for flag in ("paper", "details"):
@@ -367,6 +386,8 @@ def main(argv=None) -> None:
     table_path.parent.mkdir(parents=True, exist_ok=True)
     table_path.write_text(text)
     print(text, end="")
+    if args.details:  # printed only: the table file keeps the results
+        print("\n" + provenance(runs), end="")
     print(f"wrote {plot(runs, args.out, ema=args.ema)} and {table_path} ({len(runs)} runs)")
 
 
