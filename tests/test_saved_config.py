@@ -7,7 +7,7 @@ from omegaconf import OmegaConf
 
 from tests.test_trainer import tiny_config
 from torchrl_sors.config import Agent, RewardSource, TrainConfig, apply_preset, run_label
-from torchrl_sors.saved_config import MOVED, load_saved
+from torchrl_sors.saved_config import MOVED, REMOVED, load_saved
 from torchrl_sors.trainer import Trainer
 
 RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
@@ -66,3 +66,70 @@ def test_a_checkpoint_with_the_earlier_key_names_resumes(tmp_path):
     for p, q in zip(resumed.reward.reward_network.parameters(), trainer.reward.reward_network.parameters()):
         assert p.equal(q)
     assert cfg.reward.source == RewardSource.sors
+
+
+# ---- configs written by earlier versions (tests/data/, each naming the commit it came from) ------
+
+DATA = Path(__file__).resolve().parent / "data"
+OLDEST = DATA / "saved_config_15fdd17_hopper_sac_dense.yaml"  # the first committed run config
+TD3_BEFORE_IMPL = DATA / "saved_config_5be7ac1_hopper_sors_td3.yaml"  # a TD3 run from before td3.impl
+ASYNC_ON = DATA / "saved_config_6429a88_async_collection.yaml"  # async_collection: true, as run
+
+#: Each removed option's default when it was removed (git show 8f6e7d1^:torchrl_sors/config.py; none
+#: changed default in its lifetime), pinned here apart from ``REMOVED`` itself.
+OLD_DEFAULTS = {
+    "compile": False,
+    "async_collection": False,
+    "reward.relabel_cache": True,
+    "reward.chunk_size": 1024,
+    "flush_denormal": True,
+    "keep_freed_memory": True,
+}
+
+
+def _removed_notes(notes: list[str]) -> list[str]:
+    return [note for note in notes if any(note.startswith(f"{key}=") for key in REMOVED)]
+
+
+def test_every_removed_option_has_its_old_default():
+    assert {key: default for key, (default, _) in REMOVED.items()} == OLD_DEFAULTS
+
+
+def test_a_committed_config_with_a_removed_option_away_from_its_default_keeps_the_note():
+    assert OmegaConf.load(ASYNC_ON).async_collection is True  # the fixture as committed
+    loaded, notes = load_saved(ASYNC_ON)
+    assert notes == ["async_collection=true is no longer an option: collection runs in the training process"]
+    assert "async_collection" not in loaded
+
+
+@pytest.mark.parametrize("path", [OLDEST, TD3_BEFORE_IMPL], ids=["15fdd17", "5be7ac1"])
+def test_removed_options_at_their_old_default_give_no_note(path):
+    assert _removed_notes(load_saved(path)[1]) == []
+
+
+@pytest.mark.parametrize("key", list(OLD_DEFAULTS))
+def test_a_removed_option_gets_a_note_exactly_when_it_differs_from_its_old_default(tmp_path, key):
+    default = OLD_DEFAULTS[key]
+    other = (not default) if isinstance(default, bool) else 512
+    for value, noted in ((default, False), (other, True), (None, True)):
+        saved = OmegaConf.load(TD3_BEFORE_IMPL)  # a real config of that time; only `key` changes
+        OmegaConf.update(saved, key, value, force_add=True)
+        OmegaConf.save(saved, tmp_path / "config.yaml")
+        notes = _removed_notes(load_saved(tmp_path / "config.yaml")[1])
+        shown = "null" if value is None else str(value).lower()
+        assert notes == ([f"{key}={shown} is no longer an option: {REMOVED[key][1]}"] if noted else []), value
+
+
+def test_a_td3_run_from_before_td3_impl_goes_on_with_torchrls_eager_td3loss():
+    # td3.impl arrived in 4805668 (compiled, the default since); the runs before it ran TD3Loss eagerly
+    raw = OmegaConf.load(TD3_BEFORE_IMPL)
+    assert raw.agent == "td3" and "impl" not in raw.td3
+    loaded, _ = load_saved(TD3_BEFORE_IMPL)
+    assert loaded.td3.impl == "torchrl"
+    assert OmegaConf.to_object(loaded).td3.impl == "torchrl"
+
+
+@pytest.mark.parametrize("path", [OLDEST, ASYNC_ON], ids=["15fdd17", "6429a88"])
+def test_any_config_from_before_td3_impl_loads_with_td3_impl_torchrl(path):
+    assert "td3" not in OmegaConf.load(path)  # SAC runs from before TD3 existed
+    assert load_saved(path)[0].td3.impl == "torchrl"

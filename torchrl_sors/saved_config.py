@@ -6,31 +6,43 @@ from omegaconf import DictConfig, OmegaConf
 
 from torchrl_sors.config import TrainConfig
 
-__all__ = ["MOVED", "REMOVED", "load_saved"]
+__all__ = ["LEGACY_TD3_IMPL", "MOVED", "REMOVED", "load_saved"]
+
+#: ``td3.impl`` of a config saved before the option (commit 4805668): TD3 then ran TorchRL's
+#: ``TD3Loss`` eagerly, today's ``td3.impl=torchrl``; ``compiled`` is the default of new runs only.
+LEGACY_TD3_IMPL = "torchrl"
 
 #: Keys since renamed: a saved run config that names the old key loads with the new one.
 MOVED = {f"sac.{k}": f"agent.{k}" for k in ("batch_size", "update_every", "updates_per_round", "gamma", "polyak")}
 
 
-#: Options since removed, each with the one path that remains: a saved run config that names them
-#: still loads (``load_saved``), the run going on with that path.
+#: Options since removed: each with its default when it was removed (none changed default in its
+#: lifetime; ``git show 8f6e7d1^:torchrl_sors/config.py``) and the one path that remains. A saved run
+#: config that names them still loads (``load_saved``), the run going on with that path; a value
+#: other than that default gets a note.
 REMOVED = {
-    "compile": "the losses are compiled with sac.impl=compiled",
-    "async_collection": "collection runs in the training process",
-    "reward.relabel_cache": "learned rewards are always cached per row and reward round",
-    "reward.chunk_size": "reward.kernel=chunked was removed; auto takes onednn or autograd",
-    "flush_denormal": "fp32 denormals are always flushed to zero",
-    "keep_freed_memory": "glibc always keeps freed memory mapped",
+    "compile": (False, "the losses are compiled with sac.impl=compiled"),
+    "async_collection": (False, "collection runs in the training process"),
+    "reward.relabel_cache": (True, "learned rewards are always cached per row and reward round"),
+    "reward.chunk_size": (1024, "reward.kernel=chunked was removed; auto takes onednn or autograd"),
+    "flush_denormal": (True, "fp32 denormals are always flushed to zero"),
+    "keep_freed_memory": (True, "glibc always keeps freed memory mapped"),
 }
+
+
+def _shown(value) -> str:
+    """``value`` as a command line writes it (``true``, ``null``, ``512``)."""
+    return "null" if value is None else str(value).lower() if isinstance(value, bool) else str(value)
 
 
 def load_saved(path) -> tuple[DictConfig, list[str]]:
     """A run's saved ``config.yaml`` merged into the schema, and a note per removed option it set.
 
     Removed options are dropped; ``sac.impl=fused`` becomes ``compiled`` (the same losses, to float
-    summation order) and ``reward.kernel=chunked`` becomes ``auto``; a run from before ``td3.impl``
-    goes on with TD3's eager update (``torchrl``), the one it ran with. Renamed keys (``MOVED``; the
-    agent's name, once ``agent: sac``, is ``agent.name``) load under their new names."""
+    summation order) and ``reward.kernel=chunked`` becomes ``auto``; a config saved before
+    ``td3.impl`` existed goes on with TD3's eager update (``LEGACY_TD3_IMPL``), the one it ran with.
+    Renamed keys (``MOVED``; the agent's name, once ``agent: sac``, is ``agent.name``) load under
+    their new names."""
     saved = OmegaConf.load(path)
     notes = []
     if "agent" in saved and not OmegaConf.is_dict(saved.agent):  # agent: sac (a plain name until 0.2)
@@ -41,15 +53,15 @@ def load_saved(path) -> tuple[DictConfig, list[str]]:
         node = OmegaConf.select(saved, parent)
         if node is not None and name in node:
             OmegaConf.update(saved, new, node.pop(name), merge=True)
-    for key, what in REMOVED.items():
+    for key, (default, what) in REMOVED.items():
         parent, _, name = key.rpartition(".")
         node = OmegaConf.select(saved, parent) if parent else saved
         if node is not None and name in node:
-            if OmegaConf.select(saved, key) not in (None, False, True, 1024):  # not a removed default
-                notes.append(f"{key}={OmegaConf.select(saved, key)} is no longer an option: {what}")
-            node.pop(name)
-    if "td3" in saved and "impl" not in saved.td3:  # runs before td3.impl ran TD3Loss eagerly: go on so
-        saved.td3.impl = "torchrl"
+            value = node.pop(name)
+            if type(value) is not type(default) or value != default:  # True == 1, yet not the default
+                notes.append(f"{key}={_shown(value)} is no longer an option: {what}")
+    if OmegaConf.select(saved, "td3.impl") is None:  # saved before td3.impl: TD3 ran TD3Loss eagerly
+        OmegaConf.update(saved, "td3.impl", LEGACY_TD3_IMPL, force_add=True)
     for key, old, new in (("sac.impl", "fused", "compiled"), ("reward.kernel", "chunked", "auto")):
         if OmegaConf.select(saved, key) == old:
             OmegaConf.update(saved, key, new)

@@ -7,8 +7,10 @@ import copy
 import json
 import os
 import random
+import re
 import shutil
 import warnings
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +33,7 @@ __all__ = [
 
 FORMAT = "torchrl_sors-checkpoint-v1"
 KEEP = 2  # checkpoints kept on disk; the older one is a fallback, never needed for atomicity
+_NAME = re.compile(r"step_(\d+)")  # step_000001500 as written; step_1500 (a hand copy) is read too
 
 
 class CheckpointError(RuntimeError):
@@ -85,7 +88,8 @@ def save_checkpoint(root: Path, step: int, state: dict[str, Any]) -> Path:
             torch.save(state, f)
             f.flush()
             os.fsync(f.fileno())
-        (tmp / "meta.json").write_text(json.dumps({"format": FORMAT, "step": step}))
+            size = os.fstat(f.fileno()).st_size  # a truncated copy shows without reading the state
+        (tmp / "meta.json").write_text(json.dumps({"format": FORMAT, "step": step, "state_bytes": size}))
         _fsync_dir(tmp)
     except (OSError, RuntimeError) as err:  # disk full, file-size limit: torch.save raises either
         shutil.rmtree(tmp, ignore_errors=True)
@@ -101,33 +105,93 @@ def save_checkpoint(root: Path, step: int, state: dict[str, Any]) -> Path:
     pointer.write_text(final.name)
     os.replace(pointer, root / "latest")
     _fsync_dir(root)
-    for old in sorted(root.glob("step_*"))[:-KEEP]:
-        shutil.rmtree(old, ignore_errors=True)
+    _rotate(root, final)
     return final
 
 
+def _step_of(path: Path) -> int | None:
+    """The training step in a checkpoint directory's name (``step_<N>``, zero-padded or not), or None
+    for anything else (a ``.tmp_*`` write in progress, the ``latest`` pointer, other files)."""
+    match = _NAME.fullmatch(path.name)
+    return int(match.group(1)) if match and path.is_dir() else None
+
+
+def _by_step(root: Path) -> list[tuple[int, Path]]:
+    """The checkpoint directories in ``root`` with their steps, newest (highest step) first, whatever
+    their names' padding (``step_100000`` is newer than ``step_20000``)."""
+    found = [(step, p) for p in root.iterdir() if (step := _step_of(p)) is not None] if root.is_dir() else []
+    return sorted(found, key=lambda item: (-item[0], item[1].name))
+
+
+def _looks_intact(path: Path) -> bool:
+    """Whether ``path`` would load, judged without reading its state (a buffer of gigabytes): a
+    meta.json of this format, and a state.pt of the size it recorded that ends with its zip
+    directory, as ``torch.save`` writes it (checkpoints of earlier versions record no size)."""
+    try:
+        meta = json.loads((path / "meta.json").read_text())
+        size = (path / "state.pt").stat().st_size
+    except (OSError, ValueError):
+        return False
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT or not isinstance(meta.get("step"), int):
+        return False
+    if meta.get("state_bytes", size) != size:
+        return False
+    return size > 0 and zipfile.is_zipfile(path / "state.pt")
+
+
+def _rotate(root: Path, written: Path) -> None:
+    """Deletes the checkpoints older than the ``KEEP`` newest steps that look intact (``written``,
+    just synced, counts without a look): a corrupt one never stands in for an older one that loads,
+    and newer corrupt ones (a broken copy) stay until the run rewrites or outgrows their step."""
+    found = _by_step(root)
+    intact: list[int] = []  # distinct steps, newest first: a same-step copy is no fallback
+    for step, path in found:
+        if len(intact) < KEEP and step not in intact and (path == written or _looks_intact(path)):
+            intact.append(step)
+    if len(intact) < KEEP:
+        return
+    for step, path in found:
+        if path != written and step < intact[-1]:
+            shutil.rmtree(path, ignore_errors=True)
+
+
+def _pointed(root: Path) -> Path | None:
+    """The directory that ``root/latest`` names, existing or not; None without a pointer."""
+    pointer = root / "latest"
+    name = pointer.read_text().strip() if pointer.is_file() else ""
+    return root / name if name else None
+
+
 def latest_checkpoint(root: Path) -> Path | None:
-    """The directory named by ``root/latest``, or None when no checkpoint was written yet."""
-    pointer = Path(root) / "latest"
-    if not pointer.is_file():
-        return None
-    return Path(root) / pointer.read_text().strip()
+    """The checkpoint named by ``root/latest``; where that pointer is missing or names a directory
+    since deleted, the newest by step that looks intact (or else the newest by step); None when no
+    checkpoint was written yet."""
+    root = Path(root)
+    named = _pointed(root)
+    if named is not None and named.is_dir():
+        return named
+    found = [path for _, path in _by_step(root)]
+    return next((path for path in found if _looks_intact(path)), found[0] if found else None)
 
 
 def load_latest_intact(root: Path) -> tuple[Path, dict[str, Any]] | None:
     """The newest checkpoint under ``root`` that loads, with its state; None where none was written.
 
-    ``root/latest`` is tried first, then the other kept checkpoints, newest first: a corrupt newest
-    checkpoint (a truncated copy, a failing disk) falls back to the previous one with a warning that
-    names what was skipped. Raises :class:`CheckpointError` when no kept checkpoint loads.
+    ``root/latest`` is tried first, then the other kept checkpoints, newest (highest step) first,
+    also where the pointer is missing or names a deleted directory: a corrupt newest checkpoint (a
+    truncated copy, a failing disk) falls back to the previous one with a warning that names what
+    was skipped. Raises :class:`CheckpointError` when no kept checkpoint loads.
     """
     root = Path(root)
-    latest = latest_checkpoint(root)
-    candidates = [latest] if latest is not None else []
-    candidates += [p for p in sorted(root.glob("step_*"), reverse=True) if p != latest]
-    if not candidates:
-        return None
+    named = _pointed(root)
+    candidates = [path for _, path in _by_step(root)]
     skipped = []
+    if named is not None and named.is_dir():
+        candidates = [named] + [p for p in candidates if p != named]
+    elif named is not None:
+        skipped.append(f"{named} (named by {root / 'latest'}) does not exist.")
+    if not candidates and not skipped:
+        return None
     for path in candidates:
         try:
             state = load_checkpoint(path)
@@ -160,8 +224,16 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
         meta = json.loads((path / "meta.json").read_text())
     except (OSError, ValueError) as err:
         raise CheckpointError(f"{path} is not a torchrl_sors checkpoint (meta.json unreadable: {err}).") from None
-    if meta.get("format") != FORMAT:
-        raise CheckpointError(f"{path} has format {meta.get('format')!r}; this version reads {FORMAT!r}.")
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        found = meta.get("format") if isinstance(meta, dict) else meta
+        raise CheckpointError(f"{path} has format {found!r}; this version reads {FORMAT!r}.")
+    if not isinstance(meta.get("step"), int):
+        raise CheckpointError(f"{path}: meta.json has step {meta.get('step')!r}; expected an integer.")
+    recorded, state_file = meta.get("state_bytes"), path / "state.pt"
+    if recorded is not None and state_file.is_file() and state_file.stat().st_size != recorded:
+        raise CheckpointError(
+            f"{state_file} is corrupt or truncated: {state_file.stat().st_size} bytes, meta.json recorded {recorded}."
+        )
     try:
         state = torch.load(path / "state.pt", weights_only=True, map_location="cpu")
     except Exception as err:  # truncated or corrupt file, or a foreign object in it

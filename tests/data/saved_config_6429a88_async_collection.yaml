@@ -1,0 +1,58 @@
+# From commit 6429a88bf7b77ab12f029449e311a59364be52fe, benchmarks/results/async_quick/hopper/0_hopper_sors_seed0/config.yaml; copied unchanged below this line.
+env:
+  name: hopper
+  id: Hopper-v5
+  delay: 20
+  max_episode_steps: 1000
+  num_envs: 1
+algo: sors
+preset: released
+seed: 0
+total_steps: 30000
+warmup_steps: 2000
+warmup_policy: policy
+buffer_size: 30000
+eval_interval: 5000
+eval_episodes: 5
+checkpoint_interval: 10000
+device: cpu
+num_threads: 1
+flush_denormal: true
+keep_freed_memory: true
+async_collection: true
+compile: false
+resume: null
+sac:
+  hidden_sizes:
+  - 256
+  - 256
+  batch_size: 100
+  update_every: 50
+  updates_per_round: 50
+  actor_lr: 0.0003
+  qvalue_lr: 0.001
+  alpha_lr: 0.0003
+  gamma: 0.99
+  polyak: 0.995
+  alpha_init: 0.2
+  impl: compiled
+reward:
+  arch: released
+  num_members: 4
+  update_every: 1000
+  steps_per_update: 100
+  num_pairs: 10
+  per_member_pairs: true
+  lr: 0.001
+  weight_decay: 1.0e-05
+  discount: 1.0
+  kendall_episodes: 50
+  precision: fp32
+  kernel: auto
+  chunk_size: 1024
+  concurrent: false
+logger:
+  wandb: disabled
+  project: torchrl_sors
+  log_interval: 1000
+  progress: false
