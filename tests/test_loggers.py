@@ -160,3 +160,26 @@ def test_a_fresh_start_hides_the_tensorboard_events_of_an_attempt_killed_before_
         time.sleep(1.1)  # one event file per second: the second session must not overwrite the first
     assert len(list((tmp_path / "tensorboard").rglob("events.*"))) == 2
     assert tensorboard_scalars(tmp_path, "eval/true_return") == [(0, 7.0)]
+
+
+def test_issue35_item9_an_offline_wandb_run_prints_one_line_saying_where_it_is_and_how_to_sync_it(
+    tmp_path, monkeypatch, capfd
+):
+    """wandb printed ~30 lines per run (version, offline notice, history and summary panels, sync
+    hint, log dir); an offline run now prints one: its directory and the ``wandb sync`` command."""
+    from torchrl_sors.trainer.loggers import close_loggers, make_loggers
+
+    monkeypatch.delenv("WANDB_MODE", raising=False)  # TorchRL's offline logger sets it: restored after
+    monkeypatch.delenv("WANDB_SILENT", raising=False)
+    cfg = tiny_config()
+    cfg.logger.wandb = "offline"
+    loggers = make_loggers(cfg, tmp_path, env_steps=0, wandb_id="issue35", resumed=False)
+    for step in (0, 500):
+        for logger in loggers:
+            logger.log_scalar("eval/true_return", float(step), step=step)
+    close_loggers(loggers)
+    captured = capfd.readouterr()
+    printed = [line for line in (captured.out + captured.err).splitlines() if "wandb" in line.lower()]
+    (run,) = (tmp_path / "wandb").glob("offline-run-*")
+    assert printed == [f"wandb: offline run written to {run}; upload it with: wandb sync {run}"], printed
+    assert (run / "run-issue35.wandb").exists()  # the run itself is still written

@@ -191,6 +191,22 @@ def test_main_writes_png_and_table(multirun, runs, tmp_path, capsys):
     assert md in capsys.readouterr().out
 
 
+def test_issue35_item9_by_default_the_figure_and_table_go_to_outputs_plots_and_are_named(
+    multirun, tmp_path, monkeypatch, capsys
+):
+    """Not the current directory (the repo root, where git saw them): ``outputs/`` is git-ignored."""
+    monkeypatch.chdir(tmp_path)
+    main([str(multirun)])
+    written = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*") if p.is_file())
+    assert written == ["outputs/plots/sors_figure.md", "outputs/plots/sors_figure.png"]
+    printed = capsys.readouterr().out
+    assert f"wrote outputs/plots/sors_figure.png and outputs/plots/sors_figure.md ({len(RUNS)} runs)" in printed
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    usage = " ".join(capsys.readouterr().out.split())
+    assert "(default: outputs/plots/sors_figure.png, below the current directory)" in usage
+
+
 def test_main_table_path(multirun, tmp_path):
     main([str(multirun), "--out", str(tmp_path / "f.png"), "--table", str(tmp_path / "t.md")])
     assert "last shared step" in (tmp_path / "t.md").read_text()

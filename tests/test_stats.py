@@ -1,13 +1,17 @@
 """The few-seed statistics (rliable) on run directories with known scores."""
 
+import importlib.util
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
-pytest.importorskip("rliable", reason="needs the stats extra (rliable)")
+from tests.test_plot import write_run
+from torchrl_sors.plot import load_runs
+from torchrl_sors.stats import aggregate_table, env_scores, main
 
-from tests.test_plot import write_run  # noqa: E402
-from torchrl_sors.plot import load_runs  # noqa: E402
-from torchrl_sors.stats import aggregate_table, env_scores, main  # noqa: E402
+needs_rliable = pytest.mark.skipif(importlib.util.find_spec("rliable") is None, reason="needs the stats extra")
 
 # env -> method -> the three seeds' returns at the env's step (an earlier evaluation is 0)
 SCORES = {
@@ -28,6 +32,7 @@ def root(tmp_path_factory):
     return root
 
 
+@needs_rliable
 def test_scores_are_each_seeds_evaluation_at_the_envs_step(root):
     scores = env_scores(load_runs([root]), AT)
     for env, methods in SCORES.items():
@@ -35,6 +40,7 @@ def test_scores_are_each_seeds_evaluation_at_the_envs_step(root):
             np.testing.assert_array_equal(scores[env][method], values)
 
 
+@needs_rliable
 def test_table_normalises_by_the_two_baselines_and_compares_sors_with_sac_delayed(root):
     text = aggregate_table(env_scores(load_runs([root]), AT), reps=200)
     assert "| hopper | SORS | 3 | 500.0 ± 163.3 | 500.0 [" in text  # population std, IQM of 3 = mean
@@ -51,6 +57,7 @@ def test_table_normalises_by_the_two_baselines_and_compares_sors_with_sac_delaye
     assert rows["all envs"].startswith("| all envs | 0.75 [")
 
 
+@needs_rliable
 def test_each_envs_probability_of_improvement_uses_all_its_seeds_the_aggregate_the_common_ones():
     five = {"sors": np.array([0.0, 0, 0, 10, 10]), "sac": np.ones(5), "sac_dense": np.full(5, 20.0)}
     three = {k: np.array(v, dtype=float) for k, v in SCORES["hopper"].items()}
@@ -61,6 +68,7 @@ def test_each_envs_probability_of_improvement_uses_all_its_seeds_the_aggregate_t
     assert rows["all envs"].startswith("| all envs | 0.50 [")  # halfcheetah's lowest 3: 0; hopper: 1
 
 
+@needs_rliable
 def test_cli_writes_the_table_and_refuses_a_bad_step(root, tmp_path, capsys):
     out = tmp_path / "stats.md"
     main([str(root), "--at", "hopper=2000,walker2d=4000", "--reps", "100", "--out", str(out)])
@@ -70,6 +78,7 @@ def test_cli_writes_the_table_and_refuses_a_bad_step(root, tmp_path, capsys):
     assert "need ENV=STEP" in capsys.readouterr().err
 
 
+@needs_rliable
 def test_the_table_is_the_same_on_every_call_and_leaves_numpys_global_stream_alone(root):
     # rliable draws its resampling indices from NumPy's global RNG: the table must not depend on it
     scores = env_scores(load_runs([root]), AT)
@@ -82,3 +91,26 @@ def test_the_table_is_the_same_on_every_call_and_leaves_numpys_global_stream_alo
     aggregate_table(scores, reps=200)
     assert np.random.random() == after
     assert aggregate_table(scores, reps=200, seed=1) != first  # the seed is what picks the stream
+
+
+MISSING = (
+    'python -m torchrl_sors.stats: error: needs the stats extra (rliable); pip install ".[stats]" in the '
+    'repository, or pip install "rliable>=1.2" "pandas<3"'
+)
+
+
+def test_issue35_item9_without_rliable_the_cli_names_the_install_and_exits_2(root, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "rliable", None)  # import rliable fails as if not installed
+    with pytest.raises(SystemExit) as exit_:
+        main([str(root), "--at", "hopper=2000"])
+    assert exit_.value.code == 2
+    assert MISSING in capsys.readouterr().err
+
+
+def test_issue35_item9_without_rliable_python_m_stats_ends_without_a_traceback(root):
+    block = "import sys; sys.modules['rliable'] = None; import runpy; runpy.run_module('torchrl_sors.stats', "
+    block += "run_name='__main__')"
+    args = [sys.executable, "-c", block, str(root), "--at", "hopper=2000"]
+    out = subprocess.run(args, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+    assert MISSING in out.stderr

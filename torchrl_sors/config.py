@@ -323,10 +323,13 @@ def _resolve_algo(cfg: TrainConfig) -> None:
     if cfg.algo is not None:
         source, agent = ALGOS[cfg.algo.value]
         if cfg.reward.source not in (None, source) or cfg.agent.name not in (None, agent):
+            # only what the user gave: an unset reward= or agent= is None here
+            pairs = (("reward", cfg.reward.source), ("agent", cfg.agent.name))
+            given = [f"{key}={getattr(value, 'value', value)}" for key, value in pairs if value is not None]
             raise ValueError(
                 f"config: algo={cfg.algo.value} means reward={source.value} agent={agent.value}, but "
-                f"reward={getattr(cfg.reward.source, 'value', None)} agent={getattr(cfg.agent.name, 'value', None)} "
-                "were given; drop algo= to choose reward= and agent= freely."
+                f"{' '.join(given)} {'was' if len(given) == 1 else 'were'} given; "
+                "drop algo= to choose reward= and agent= freely."
             )
         cfg.reward.source, cfg.agent.name = source, agent
         return

@@ -2,11 +2,13 @@
 
 Usage::
 
-    python -m torchrl_sors.plot RUN_DIR_OR_PARENT... [--out sors_figure.png] [--table sors_figure.md]
+    python -m torchrl_sors.plot RUN_DIR_OR_PARENT... [--out outputs/plots/sors_figure.png] [--table PATH.md]
                                 [--ema 0.9] [--steps 25000,50000,75000,100000] [--paper] [--details]
 
 Every directory below the given paths that holds ``config.yaml`` (with ``env.name`` and ``seed``) and
-``logs/scalars/eval/true_return.csv`` (``step,value`` lines, no header) is one run. A duplicated step keeps its
+``logs/scalars/eval/true_return.csv`` (``step,value`` lines, no header) is one run. The figure and its table
+go to ``outputs/plots/sors_figure.png`` and ``.md`` below the current directory (git ignores ``outputs/``)
+unless ``--out`` and ``--table`` say otherwise; the paths written are printed. A duplicated step keeps its
 last value. A run's method is its :func:`~torchrl_sors.config.run_label` (``sors``, ``sac``, ``sac_dense``, or
 ``SOURCE_AGENT`` such as ``rrd_sac``). The figure has one panel per env and one line per method: the mean over
 seeds with a +- std band (population std, ``ddof=0``). Curves are drawn only at the steps evaluated by *every* seed
@@ -44,6 +46,7 @@ __all__ = [
 ]  # fmt: skip
 
 CSV = Path("logs", "scalars", "eval", "true_return.csv")
+OUT = Path("outputs", "plots", "sors_figure.png")  # the default --out: git ignores outputs/
 LABELS = {
     "sors": "SORS",
     "sac": "SAC (delayed reward)",
@@ -352,7 +355,9 @@ def main(argv=None) -> None:
     """Command-line entry point: ``python -m torchrl_sors.plot RUN_DIR... [options]`` (see the module docstring)."""
     parser = argparse.ArgumentParser(prog="python -m torchrl_sors.plot", description=(__doc__ or "").split("\n")[0])
     parser.add_argument("paths", nargs="+", help="run directories or any directories above them")
-    parser.add_argument("--out", type=Path, default=Path("sors_figure.png"), help="PNG to write")
+    parser.add_argument(
+        "--out", type=Path, default=OUT, help=f"PNG to write (default: {OUT}, below the current directory)"
+    )
     parser.add_argument("--table", type=Path, help="markdown table to write (default: --out with .md)")
     parser.add_argument("--ema", type=_ema_arg, default=0.0, help="EMA smoothing factor in [0, 1) (default 0)")
     parser.add_argument("--steps", type=_steps_arg, help="comma-separated table steps (default: last shared step)")

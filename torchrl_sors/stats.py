@@ -14,7 +14,8 @@ on the delayed reward 0 (the SORS paper's two baselines; "human-normalised" in r
 Over the envs that have both baselines: IQM, mean and median of the normalised scores with CIs,
 and the probability of improvement P(SORS > SAC-delayed) per env (on all of its seeds) and overall
 with its CI. The aggregates need as many runs per env: they take the lowest ``n`` seeds of each env,
-``n`` the fewest any env has, and say so. Needs the ``stats`` extra (rliable).
+``n`` the fewest any env has, and say so. Needs the ``stats`` extra (rliable): ``pip install ".[stats]"``
+in the repository; without it the command stops at once, saying so.
 """
 
 from __future__ import annotations
@@ -142,6 +143,15 @@ def main(argv=None) -> None:
     parser.add_argument("--reps", type=int, default=2000, help="bootstrap replications (default 2000)")
     parser.add_argument("--out", type=Path, help="markdown file to write (also printed)")
     args = parser.parse_args(argv)
+    try:  # the optional dependency, before any run is read
+        import rliable.library  # noqa: F401
+        import rliable.metrics  # noqa: F401
+    except ImportError as err:  # not installed, or rliable's arch failing under pandas 3
+        parser.exit(
+            2,
+            f'{parser.prog}: error: needs the stats extra (rliable); pip install ".[stats]" in the repository, '
+            f'or pip install "rliable>=1.2" "pandas<3" ({type(err).__name__}: {err})\n',
+        )
     missing = [p for p in args.paths if not Path(p).exists()]
     if missing:
         parser.error(f"no such path: {', '.join(missing)}")

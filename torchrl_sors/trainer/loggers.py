@@ -30,6 +30,10 @@ def make_loggers(cfg, run_dir: Path, *, env_steps: int, wandb_id: str, resumed: 
                 "log_env_packages": False,
                 "config": OmegaConf.to_container(OmegaConf.structured(run_cfg), resolve=True),
             }
+            if cfg.wandb == "offline":  # no console output (~30 lines); close_loggers prints where it is
+                import wandb
+
+                wandb_kwargs["settings"] = wandb.Settings(silent=True)
             loggers.append(get_logger("wandb", str(run_dir), run_dir.name, wandb_kwargs=wandb_kwargs))
         elif backend == "tensorboard":  # RUN_DIR/tensorboard/: one event file per session
             logger = get_logger("tensorboard", str(run_dir), "tensorboard")
@@ -54,9 +58,14 @@ def make_loggers(cfg, run_dir: Path, *, env_steps: int, wandb_id: str, resumed: 
 
 
 def close_loggers(loggers: list) -> None:
+    """Closes each logger; an offline wandb run prints one line: where it is and how to upload it."""
     for logger in loggers:
         if isinstance(logger, WandbLogger):
+            settings = logger.experiment.settings
             logger.experiment.finish()
+            if logger.offline:
+                run = settings.sync_dir
+                print(f"wandb: offline run written to {run}; upload it with: wandb sync {run}", flush=True)
         elif isinstance(logger, TensorboardLogger):
             logger.experiment.close()  # flushes the event file
         elif isinstance(logger, MLFlowLogger):
