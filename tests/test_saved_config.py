@@ -9,6 +9,7 @@ from tests.test_trainer import tiny_config
 from torchrl_sors.config import Agent, RewardSource, TrainConfig, apply_preset, run_label
 from torchrl_sors.saved_config import MOVED, REMOVED, load_saved
 from torchrl_sors.trainer import Trainer
+from torchrl_sors.trainer.resume import implementation_here
 
 RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
 COMMITTED = sorted(RESULTS.rglob("config.yaml"))
@@ -38,7 +39,9 @@ def test_an_old_layout_config_loads_as_the_same_run(tmp_path):
 @pytest.mark.parametrize("path", COMMITTED, ids=[str(p.parent.relative_to(RESULTS)) for p in COMMITTED])
 def test_every_committed_run_config_loads_with_its_schedule_under_agent(path):
     raw = OmegaConf.load(path)
-    cfg = apply_preset(OmegaConf.to_object(load_saved(path)[0]))
+    cfg = OmegaConf.to_object(load_saved(path)[0])
+    implementation_here(cfg, given=[])  # as a resume here does: a saved kernel this CPU lacks goes back to auto
+    cfg = apply_preset(cfg)
     assert isinstance(cfg, TrainConfig)
     for old, new in MOVED.items():
         if OmegaConf.select(raw, old) is not None:

@@ -389,12 +389,13 @@ def apply_preset(cfg: TrainConfig) -> TrainConfig:
         cfg.warmup_policy = "policy" if released and cfg.agent.name != Agent.td3 else "random"
     if cfg.buffer_size is None:
         cfg.buffer_size = cfg.total_steps
-    from torchrl_sors.modules.onednn_kernel import native_bf16_matmul, onednn_available  # torch loads here
-    from torchrl_sors.modules.step_rewards import resolve_kernel
+    from torchrl_sors.modules.step_rewards import kernel_problem, resolve_kernel, resolve_precision  # torch loads
 
-    if cfg.reward.precision == "auto":  # both resolved into the run's config.yaml: a resume keeps them
-        native = cfg.device == "cpu" and native_bf16_matmul() and onednn_available("bf16")
-        cfg.reward.precision = "bf16" if native else "fp32"
+    # both resolved into the run's config.yaml: the record names what ran (a resume re-checks them)
+    cfg.reward.precision = resolve_precision(cfg.reward.precision, cfg.device)
+    problem = kernel_problem(cfg.reward.kernel, cfg.reward.precision, cfg.device)
+    if problem is not None:
+        raise ValueError(f"config: {problem}; use reward.kernel=auto (or autograd), which runs anywhere.")
     cfg.reward.kernel = resolve_kernel(cfg.reward.kernel, cfg.reward.precision, cfg.device)
     return cfg
 

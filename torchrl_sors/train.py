@@ -16,9 +16,10 @@ Examples::
 
 from __future__ import annotations
 
+import contextlib
+import shutil
 import signal
 import sys
-from enum import Enum
 from pathlib import Path
 
 import hydra
@@ -28,6 +29,13 @@ from omegaconf import DictConfig, OmegaConf
 
 from torchrl_sors.config import TrainConfig, apply_preset, register_configs, run_label
 from torchrl_sors.saved_config import MOVED, load_saved
+from torchrl_sors.trainer.resume import (
+    ResumeRefused,
+    checkpoint_steps,
+    implementation_here,
+    override_keys,
+    resumed_config,
+)
 from torchrl_sors.trainer.runtime import available_cores, check_device_available, default_threads
 
 CONF_DIR = str(Path(__file__).resolve().parent / "conf")  # shipped in the wheel (package data)
@@ -61,123 +69,110 @@ def _run_dir(default: str, *, _root_) -> str:
 
 
 def _output_subdir(default: str, *, _root_) -> str | None:
-    """Hydra's ``.hydra/`` record of the composed config: kept from the run's start, not overwritten on resume."""
-    return None if _root_.resume else default
+    """Hydra's ``.hydra/`` record of the composed config: kept from the run's start, not overwritten on
+    resume, nor by a rerun into a run directory that holds checkpoints (which resumes it). Hydra resolves
+    this after it has set ``hydra.runtime.output_dir`` and before it writes the record."""
+    if _root_.resume:
+        return None
+    run_dir = OmegaConf.select(_root_, "hydra.runtime.output_dir", default=None)
+    return None if run_dir and _has_checkpoints(Path(run_dir)) else default
 
 
 OmegaConf.register_new_resolver("sors_run_name", _run_name)
 OmegaConf.register_new_resolver("sors_run_dir", _run_dir)
 OmegaConf.register_new_resolver("sors_output_subdir", _output_subdir)
 
-#: What a resume may change: how long it trains, and resources, logging, evaluation and checkpoints.
-#: Everything else decides what is learned, and a resume refuses to change it.
-RESUMABLE = ("total_steps", "num_threads", "eval_interval", "eval_episodes", "checkpoint_interval", "logger")
 
-
-def _fail(message: str, code: int = 2) -> None:
+def _fail(message: str, code: int = 2, *, run_dir: Path | None = None) -> None:
+    """Prints the error and exits; a new run's directory that holds only what Hydra wrote before
+    ``main`` (``.hydra/``) is removed with it, so a refused start leaves nothing behind."""
+    if run_dir is not None:
+        _remove_unstarted(run_dir)
     print(f"torchrl_sors.train: error: {message}", file=sys.stderr)
     sys.exit(code)
 
 
+def _remove_unstarted(run_dir: Path) -> None:
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir() or any(p.name not in (".hydra", "train.log") for p in run_dir.iterdir()):
+        return
+    shutil.rmtree(run_dir, ignore_errors=True)
+    cwd = Path.cwd().resolve()
+    for parent in run_dir.resolve().parents:  # outputs/hopper/sors/ left empty by it
+        if parent == cwd or cwd not in parent.parents or any(parent.iterdir()):
+            break
+        parent.rmdir()
+
+
+def _has_checkpoints(run_dir: Path) -> bool:
+    return bool(checkpoint_steps(run_dir)) or (Path(run_dir) / "checkpoints" / "latest").is_file()
+
+
 def resolve_config(cfg: DictConfig) -> tuple[TrainConfig, Path]:
-    """The validated config and the run directory (a resumed run keeps its own of both)."""
-    if cfg.resume:
-        run_dir = Path(cfg.resume)
+    """The validated config and the run directory (a resumed run keeps its own of both).
+
+    ``resume=RUN_DIR`` resumes; so does a command whose run directory already holds checkpoints (a
+    rerun of a sweep or a Makefile target): both go through the same checks and keep the run's record."""
+    hydra_cfg = HydraConfig.get()
+    keys: list[str] = []
+    run_dir = Path(cfg.resume) if cfg.resume else Path(hydra_cfg.runtime.output_dir)
+    rerun = not cfg.resume and _has_checkpoints(run_dir)
+    if cfg.resume or rerun:
+        what = f"resume={cfg.resume!r}" if cfg.resume else f"rerun into {run_dir}"
         saved = run_dir / "config.yaml"
         if not saved.is_file():
-            _fail(f"resume={cfg.resume!r}: no config.yaml there; expected a run directory of this trainer.")
+            _fail(f"{what}: no config.yaml there; expected a run directory of this trainer.")
+        if rerun:
+            note = f"{run_dir} holds checkpoints: resuming it (as resume={run_dir})"
+            print(f"torchrl_sors.train: note: {note}.", file=sys.stderr)
         saved_cfg, notes = load_saved(saved)
         for note in notes:
             print(f"torchrl_sors.train: note: {note}.", file=sys.stderr)
-        cfg = _resumed_config(saved_cfg, cfg, HydraConfig.get())
+        keys = override_keys(hydra_cfg, Path(CONF_DIR))
+        try:
+            cfg = resumed_config(saved_cfg, cfg, keys, run_dir)
+        except ResumeRefused as err:
+            _fail(f"{what}: {err}")
         cfg.resume = str(run_dir)
-    else:
-        if _env_missing(cfg):
-            _fail(f"choose an env with +env=NAME; choices: {', '.join(ENV_CHOICES)}.")
-        run_dir = Path(HydraConfig.get().runtime.output_dir)
+    elif _env_missing(cfg):
+        _fail(f"choose an env with +env=NAME; choices: {', '.join(ENV_CHOICES)}.", run_dir=run_dir)
+    fresh = None if cfg.resume else run_dir
     try:
-        train_cfg = apply_preset(OmegaConf.to_object(cfg))
+        train_cfg = OmegaConf.to_object(cfg)
+        fallback = implementation_here(train_cfg, keys) if cfg.resume else []
+        train_cfg = apply_preset(train_cfg)
         check_device_available(train_cfg.device)
     except ValueError as err:
-        _fail(str(err))
+        _fail(str(err), run_dir=fresh)
+    for key, old in fallback:
+        new = OmegaConf.select(OmegaConf.structured(train_cfg), key)
+        print(
+            f"torchrl_sors.train: note: the run's {key}={old} cannot run here; it goes on with {key}={new} "
+            f"(set {key}=... to choose).",
+            file=sys.stderr,
+        )
+    if cfg.resume and train_cfg.reward.precision == "bf16" and "reward.precision" not in keys:
+        _note_emulated_bf16(train_cfg)
     if train_cfg.num_threads is None:
-        train_cfg.num_threads = default_threads(train_cfg, jobs=_parallel_jobs(HydraConfig.get()))
+        train_cfg.num_threads = default_threads(train_cfg, jobs=_parallel_jobs(hydra_cfg))
+    if cfg.resume and train_cfg.buffer_size < train_cfg.total_steps:
+        print(
+            f"torchrl_sors.train: note: total_steps={train_cfg.total_steps} exceeds the run's buffer_size="
+            f"{train_cfg.buffer_size}: from then on the newest {train_cfg.buffer_size} steps are kept.",
+            file=sys.stderr,
+        )
     return train_cfg, run_dir
 
 
-def _override_keys(hydra_cfg: DictConfig) -> list[str]:
-    """The config keys the command line set: each ``key=value``, and every key of each chosen group
-    option (``+env=walker2d``: ``env.name``, ``env.id``, ...; ``+experiment=smoke``: its keys)."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
+def _note_emulated_bf16(cfg: TrainConfig) -> None:
+    from torchrl_sors.modules.onednn_kernel import native_bf16_matmul
 
-    keys = []
-    for override in OverridesParser.create().parse_overrides(list(hydra_cfg.overrides.task)):
-        key = override.key_or_group
-        if key == "resume" or key.startswith("hydra"):
-            continue
-        if key not in hydra_cfg.runtime.choices:  # a plain key
-            keys.append(key)
-            continue
-        option = Path(CONF_DIR) / key / f"{override.value()}.yaml"
-        header = option.read_text().split("\n", 1)[0] if option.is_file() else ""
-        package = header.removeprefix("# @package").strip() if header.startswith("# @package") else key
-        prefix = "" if package == "_global_" else f"{package}."
-        flat = _flatten(OmegaConf.to_container(OmegaConf.load(option))) if option.is_file() else {}
-        keys += [f"{prefix}{k}" for k in flat] or [key]
-    return keys
-
-
-def _flatten(tree: dict, prefix: str = "") -> dict:
-    """``{"a": {"b": 1}}`` as ``{"a.b": 1}``."""
-    flat = {}
-    for name, value in tree.items():
-        if isinstance(value, dict) and value:
-            flat.update(_flatten(value, f"{prefix}{name}."))
-        else:
-            flat[f"{prefix}{name}"] = value
-    return flat
-
-
-def _resumed_config(saved: DictConfig, given: DictConfig, hydra_cfg: DictConfig) -> DictConfig:
-    """The saved run config with the command line's resumable overrides applied (``RESUMABLE``).
-
-    An override of anything else is refused, naming it, unless it repeats the saved value: a
-    resumed run must go on learning what it learned (env, reward, agent, networks, schedule)."""
-    changed = []
-    for key in dict.fromkeys(_override_keys(hydra_cfg)):
-        value = OmegaConf.select(given, key, default=None, throw_on_missing=False)
-        value = OmegaConf.to_container(value, resolve=True) if OmegaConf.is_config(value) else value
-        if key.split(".")[0] in RESUMABLE:
-            OmegaConf.update(saved, key, value, merge=False)
-            continue
-        old = OmegaConf.select(saved, key, default=None, throw_on_missing=False)
-        old = OmegaConf.to_container(old, resolve=True) if OmegaConf.is_config(old) else old
-        if _plain(value) != _plain(old):
-            changed.append(f"{key} (the run has {_plain(old)!r}, the command line {_plain(value)!r})")
-    if changed:
-        _fail(
-            f"resume={given.resume!r} cannot change what the run learns: {'; '.join(changed)}. A resume may "
-            f"change only {', '.join(k + ('.*' if k == 'logger' else '') for k in RESUMABLE)}; "
-            "start a new run for the rest."
-        )
-    if saved.buffer_size < saved.total_steps:
+    if cfg.device == "cpu" and not native_bf16_matmul():
         print(
-            f"torchrl_sors.train: note: total_steps={saved.total_steps} exceeds the run's buffer_size="
-            f"{saved.buffer_size}: from then on the newest {saved.buffer_size} steps are kept.",
+            "torchrl_sors.train: note: the run's reward.precision=bf16 runs emulated on this CPU (no AMX or "
+            "AVX512-BF16), slower than fp32; resume with reward.precision=fp32 to change it.",
             file=sys.stderr,
         )
-    return saved
-
-
-def _plain(value):
-    """Enums as their values, for comparing the composed config with the saved one."""
-    if isinstance(value, Enum):
-        return value.value
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    return value
 
 
 def _parallel_jobs(hydra_cfg: DictConfig) -> int:
@@ -206,13 +201,24 @@ def main(cfg: DictConfig) -> None:
     # torch and torchrl load here, once the config is known to be good: a bad one is refused in ~1 s
     from torchrl_sors.trainer import NonFiniteError, Trainer
     from torchrl_sors.trainer.checkpoint import CheckpointError, latest_checkpoint
+    from torchrl_sors.trainer.provenance import record_start, record_stop
 
     run_dir.mkdir(parents=True, exist_ok=True)
     try:
         trainer = Trainer(train_cfg, run_dir)
     except CheckpointError as err:
         _fail(f"cannot resume from {run_dir}: {err}")
+    if trainer.resumed_from is not None:
+        print(
+            f"torchrl_sors.train: resuming {run_dir} from {trainer.resumed_from.name} at env step "
+            f"{trainer.env_steps} (to total_steps={train_cfg.total_steps})."
+        )
     OmegaConf.save(OmegaConf.structured(train_cfg), run_dir / "config.yaml")  # a refused resume keeps the old
+    resumed_from = trainer.env_steps if trainer.resumed_from is not None else None
+    collection = "lean" if trainer._lean_collection() else "torchrl"
+    overrides = list(HydraConfig.get().overrides.task)
+    argv = list(getattr(sys, "orig_argv", sys.argv))  # the interpreter and -m too
+    record_start(run_dir, train_cfg, argv=argv, resumed_from=resumed_from, collection=collection, overrides=overrides)
 
     def request_stop(signum, frame):
         trainer.stop_signal = signum
@@ -221,15 +227,21 @@ def main(cfg: DictConfig) -> None:
     signal.signal(signal.SIGTERM, request_stop)
     try:
         metrics = trainer.train()
-    except NonFiniteError as err:
-        kept = latest_checkpoint(run_dir / "checkpoints")
-        where = f"The last good checkpoint is {kept}." if kept else "No checkpoint was written yet."
-        _fail(f"{err}. {where}", code=3)
-    except CheckpointError as err:  # a checkpoint could not be written (disk full, file-size limit)
-        _fail(str(err), code=1)
+    except BaseException as err:  # the record says how the run ended; the error itself is reported below
+        with contextlib.suppress(OSError):
+            record_stop(run_dir, step=trainer.env_steps, how="error", detail=f"{type(err).__name__}: {err}")
+        if isinstance(err, NonFiniteError):
+            kept = latest_checkpoint(run_dir / "checkpoints")
+            where = f"The last good checkpoint is {kept}." if kept else "No checkpoint was written yet."
+            _fail(f"{err}. {where}", code=3)
+        if isinstance(err, CheckpointError):  # a checkpoint could not be written (disk full, file-size limit)
+            _fail(str(err), code=1)
+        raise
     if trainer.stop_signal is not None:
+        record_stop(run_dir, step=trainer.env_steps, how="signal", detail=f"signal {trainer.stop_signal}")
         print(f"stopped by signal {trainer.stop_signal} at env step {trainer.env_steps}; resume with resume={run_dir}")
         sys.exit(128 + trainer.stop_signal)
+    record_stop(run_dir, step=trainer.env_steps, how="finished")
     print(
         f"done: {trainer.env_steps} env steps, {trainer.agent_updates} agent updates, "
         f"{trainer.reward_updates} reward updates; run dir {run_dir}"

@@ -13,17 +13,20 @@ from typing import Literal
 import torch
 from tensordict import TensorDictBase
 
-from torchrl_sors.modules.onednn_kernel import fused_tanh_is_fast, onednn_available, onednn_member_rewards
+from torchrl_sors.modules import onednn_kernel as _probe  # the capability probes, read at call time (tests fake them)
+from torchrl_sors.modules.onednn_kernel import onednn_member_rewards
 
 __all__ = [
     "KERNELS",
     "Kernel",
     "check_kernel",
     "check_reward_module",
+    "kernel_problem",
     "ensemble_step_rewards",
     "kernel_member_rewards",
     "module_step_rewards",
     "resolve_kernel",
+    "resolve_precision",
 ]
 
 Kernel = Literal["auto", "onednn", "autograd"]
@@ -110,8 +113,49 @@ def check_kernel(kernel: str, precision: str, owner: str) -> None:
     """
     if kernel not in KERNELS:
         raise ValueError(f"{owner}: kernel={kernel!r}; expected one of {', '.join(KERNELS)}.")
-    if kernel == "onednn" and not onednn_available(precision):
+    if kernel == "onednn" and not _probe.onednn_available(precision):
         raise ValueError(f"{owner}: kernel='onednn' at {precision}, but this PyTorch build lacks it.")
+
+
+def kernel_problem(kernel: str, precision: str, device: torch.device | str = "cpu") -> str | None:
+    """The rule that ``kernel`` at ``precision`` on ``device`` breaks, or None where it can run here.
+
+    "onednn" is a CPU kernel, and needs PyTorch's oneDNN fused linear + pointwise op at ``precision``
+    (:func:`~torchrl_sors.modules.onednn_kernel.onednn_available`); "auto" and "autograd" run anywhere.
+
+    Examples:
+        >>> kernel_problem("autograd", "bf16", "cuda") is None
+        True
+        >>> kernel_problem("onednn", "fp32", "cuda")
+        "reward.kernel=onednn runs on the CPU only (device='cuda')"
+    """
+    if kernel != "onednn":
+        return None
+    if torch.device(device).type != "cpu":
+        return f"reward.kernel=onednn runs on the CPU only (device={str(device)!r})"
+    if not _probe.onednn_available(precision):
+        return (
+            f"reward.kernel=onednn at reward.precision={precision} needs oneDNN's {precision} kernels, "
+            "which this CPU or PyTorch build lacks"
+        )
+    return None
+
+
+def resolve_precision(precision: str = "auto", device: torch.device | str = "cpu") -> Literal["fp32", "bf16"]:
+    """``precision`` itself, or for "auto": "bf16" on a CPU with bf16 matrix units (AMX or AVX512-BF16,
+    :func:`~torchrl_sors.modules.onednn_kernel.native_bf16_matmul`) whose PyTorch runs oneDNN at bf16,
+    "fp32" elsewhere and off the CPU (where bf16 is emulated it is slower than fp32).
+
+    Examples:
+        >>> resolve_precision("bf16", "cuda")
+        'bf16'
+        >>> resolve_precision("auto", "cuda")
+        'fp32'
+    """
+    if precision != "auto":
+        return precision
+    native = torch.device(device).type == "cpu" and _probe.native_bf16_matmul() and _probe.onednn_available("bf16")
+    return "bf16" if native else "fp32"
 
 
 def resolve_kernel(
@@ -129,10 +173,10 @@ def resolve_kernel(
     """
     if kernel != "auto":
         return kernel
-    if torch.device(device).type != "cpu" or not onednn_available(precision):
+    if torch.device(device).type != "cpu" or not _probe.onednn_available(precision):
         return "autograd"
     # bf16 is fast only on bf16 matrix units (AMX, AVX512-BF16), which come with AVX-512
-    return "onednn" if precision == "bf16" or fused_tanh_is_fast() else "autograd"
+    return "onednn" if precision == "bf16" or _probe.fused_tanh_is_fast() else "autograd"
 
 
 def kernel_member_rewards(

@@ -104,6 +104,7 @@ class Trainer:
         self._metrics: dict[str, float] = {}  # latest update metrics, logged every log_interval
         self._last_eval: dict[str, float] = {}
         found = load_latest_intact(self.run_dir / "checkpoints")  # a corrupt newest one falls back, warned
+        self.resumed_from: Path | None = None if found is None else found[0]  # the checkpoint loaded
         if found is not None:
             self.load_state(found[1])
             if self.env_steps > cfg.total_steps:

@@ -171,11 +171,14 @@ def _append(run_dir, record: dict) -> dict:
     return record
 
 
-def record_start(run_dir, cfg, *, argv: list[str], resumed_from: int | None, collection: str) -> dict:
+def record_start(
+    run_dir, cfg, *, argv: list[str], resumed_from: int | None, collection: str, overrides: list[str] | None = None
+) -> dict:
     """Appends a ``start`` record to ``run_dir/provenance.jsonl`` and returns it.
 
     ``cfg`` is the run's resolved :class:`~torchrl_sors.config.TrainConfig` (read with getattr, so
-    a field it lacks records ``None``); ``argv`` the command line; ``resumed_from`` the env step of
+    a field it lacks records ``None``); ``argv`` the command line; ``overrides`` this job's Hydra
+    overrides (in a multirun, ``argv`` is the launcher's process); ``resumed_from`` the env step of
     the checkpoint the run goes on from (``None`` for a fresh start); ``collection`` how the loop
     collects, as resolved (``lean`` or ``torchrl``). Git is asked about the package's own source
     (``None`` outside a checkout); see docs/run_directory.md, "Provenance", for every field."""
@@ -200,6 +203,7 @@ def record_start(run_dir, cfg, *, argv: list[str], resumed_from: int | None, col
             "reward_concurrent": _get(cfg, "reward.concurrent"),
         },
         "argv": [str(a) for a in argv],
+        "overrides": None if overrides is None else [str(o) for o in overrides],
         "pid": os.getpid(),
         "host": socket.gethostname(),
     }
