@@ -6,7 +6,7 @@ ENV ?= hopper
 ARGS ?=
 
 .PHONY: setup train test lint format example reproduce-hopper reproduce-hopper-toolkit reproduce-walker2d reproduce-halfcheetah
-.PHONY: reproduce-halfcheetah-k stats reproduce-swimmer reproduce-ant reproduce-humanoid reproduce-hopper-td3
+.PHONY: reproduce-halfcheetah-k stats check-results write-results reproduce-swimmer reproduce-ant reproduce-humanoid reproduce-hopper-td3
 
 HOPPER_100K := benchmarks/results/hopper_100k
 
@@ -101,3 +101,12 @@ reproduce-walker2d reproduce-halfcheetah reproduce-swimmer reproduce-ant reprodu
 		'hydra.sweep.subdir=$${sors_run_name:_}'
 	$(PY) -m torchrl_sors.plot benchmarks/results/$*_200k/runs --ema 0.6 --steps 50000,100000,150000,200000 --paper --details \
 		--out benchmarks/results/$*_200k/figure.png --table benchmarks/results/$*_200k/table.md
+
+# Every committed table and every number the READMEs quote, regenerated from the committed CSVs and
+# compared (benchmarks/check_results.py; tests/test_check_results.py runs the same check);
+# write-results rewrites them in place, to review with git diff.
+check-results: setup
+	$(PY) benchmarks/check_results.py
+
+write-results: setup
+	$(PY) benchmarks/check_results.py --write
