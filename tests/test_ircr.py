@@ -138,3 +138,30 @@ def test_guidance_reward_orders_real_hopper_steps_by_their_episode_dense_return(
     assert lower.sum() > 10**6
     assert (g[:, None] < g[None, :])[lower].all()
     assert (g[:, None] == g[None, :])[torch.tensor(traj)[:, None] == torch.tensor(traj)[None, :]].all()
+
+
+def test_the_normalisation_range_comes_from_the_buffer_not_the_sampled_batch():
+    """Issue 35, item 8: the range is that of every complete stored episode, so a batch that
+    misses the best and the worst episode still gets ``(R - R_min) / (R_max - R_min)`` of the
+    buffer; normalising over the batch's own returns would give 0 and 1 here instead."""
+    # rows 0 | 1-40 | 41-80 | 81, returns -2 (min) | 0 | 4 | 6 (max), then an open episode (100)
+    steps = torch.cat([_episodes([1, 40, 40, 1], [-2.0, 0.0, 4.0, 6.0]), _episodes([2], [100.0], first_traj=4)[:1]])
+    steps["next", "reward"][-1] = 100.0  # an open episode's reward is outside the range
+    sampler, rb = ircr_buffer(100, batch_size=16, generator=torch.Generator().manual_seed(0))
+    rb.extend(steps)
+    assert GuidanceReward(sampler).return_range() == (-2.0, 6.0)
+    middle = []
+    for _ in range(20):
+        batch = rb.sample()
+        index = batch["index"]
+        if not ((index == 0) | (index == 81)).any():  # neither extreme episode drawn
+            middle.append(batch)
+    assert middle, "some batches of 16 of 82 steps miss both one-step extreme episodes"
+    for batch in middle:
+        ret = batch["episode_return"]
+        assert set(ret.tolist()) == {0.0, 4.0}, "each of these batches holds both middle episodes"
+        expected = (ret.double() + 2.0) / 8.0  # (R - R_min) / (R_max - R_min) of the buffer: 0.25 and 0.75
+        assert torch.equal(batch["next", "guidance_reward"].squeeze(-1), expected.float())
+    # a batch of one step, or of one episode's steps, still gets the buffer's range
+    only_middle = TensorDict(episode_return=torch.tensor([4.0, 4.0, 4.0]), batch_size=[3])
+    assert GuidanceReward(sampler)(only_middle)["next", "guidance_reward"].squeeze(-1).tolist() == [0.75] * 3

@@ -620,3 +620,143 @@ def test_issue19_item6_nan_env_reward_is_refused_naming_the_episode():
     rb.extend(steps)
     with pytest.raises(ValueError, match=r"trajectory id 1, 4 steps.*not finite at step\(s\) \[1\]"):
         pair_rb.sample()
+
+
+# ---- issue 35, item 9: episodes from the done flags when the storage holds no trajectory ids -----
+
+
+def _readme_env(start=True):
+    from torchrl.envs import Compose, DoubleToFloat, GymEnv, RewardSum, StepCounter, TransformedEnv
+
+    from torchrl_sors import DelayedReward
+
+    first = [StepCounter()] if start else []
+    env = TransformedEnv(GymEnv("Hopper-v5"), Compose(*first, DoubleToFloat(), DelayedReward(20), RewardSum()))
+    env.set_seed(0)
+    return env
+
+
+def _episode_table(sampler):
+    """(lengths, returns, storage rows of every step) of the sampler's complete episodes."""
+    stored = sampler.complete_episodes()
+    rows, episode_id = sampler.episode_steps(torch.arange(stored.lengths.numel()))
+    return stored.lengths, stored.returns, rows, episode_id
+
+
+def test_issue35_the_readme_composition_filled_with_env_rollout():
+    """The README's snippet, literally, but filled with env.rollout(...) instead of a collector: the
+    storage holds no ("collector", "traj_ids"), so episodes are read from the done flags."""
+    from torchrl_sors import RewardEnsemble, RewardRelabel
+
+    torch.manual_seed(0)
+    env = _readme_env()
+    storage = LazyTensorStorage(1_000_000)  # one storage: every step held once
+    sac_rb = TensorDictReplayBuffer(storage=storage, batch_size=100)
+    pairs = TrajectoryPairSampler(num_pairs=10, num_members=4)
+    pair_rb = TensorDictReplayBuffer(storage=storage, sampler=pairs, batch_size=pairs.num_pairs)
+    reward_network = RewardEnsemble.from_env(env)
+    sac_rb.append_transform(RewardRelabel(reward_network))  # fresh relabelling at sample time
+    # random-policy rollouts end at done; a 5-step one ends open, and the next rollout resets
+    rollouts = [env.rollout(1000), env.rollout(1000), env.rollout(5), env.rollout(1000), env.rollout(1000)]
+    rollouts += [torch.cat([env.rollout(5), env.rollout(1000)])]  # and in one write
+    for rollout in rollouts:
+        sac_rb.extend(rollout)
+    assert ("collector", "traj_ids") not in storage[:1].keys(True, True)
+    assert [e.length for e in pairs._open.values()] == [5], "the 5-step run a start closed, until the next write"
+    sac_rb.extend(env.rollout(3))  # open
+    assert [e.length for e in pairs._open.values()] == [3], "only the stream's last episode is kept open"
+    complete = [r for r in rollouts[:5] if r["next", "done"][-1].all()] + [rollouts[5][5:]]
+    assert len(complete) == 5 and not rollouts[2]["next", "done"].any()
+    assert pairs.num_episodes == 5
+    lengths, returns, _, _ = _episode_table(pairs)
+    assert lengths.tolist() == [len(r) for r in complete]
+    expected = torch.tensor([float(r["next", "reward"].double().sum()) for r in complete], dtype=torch.float64)
+    torch.testing.assert_close(returns, expected, rtol=1e-12, atol=1e-9)
+    sample = pair_rb.sample()
+    assert sample.numel() > 0 and sample["member_id"].max() == 3
+    for ep in episodes_of(sample):
+        steps = ep["step_count"].reshape(-1)
+        assert (steps == torch.arange(len(steps))).all(), "whole episodes, in time order, from their first step"
+        assert ep["next", "done"][-1].all() and not ep["next", "done"][:-1].any()
+        torch.testing.assert_close(ep["next", "reward"].sum(), ep["episode_return"][0], rtol=1e-5, atol=1e-4)
+        torch.testing.assert_close(ep["next", "dense_reward"].sum(), ep["episode_return"][0], rtol=1e-4, atol=1e-3)
+    batch = sac_rb.sample()
+    assert batch["next", "learned_reward"].shape == (100, 1)
+
+
+@pytest.mark.parametrize("capacity", [10_000, 700])  # no overwrite / heavy circular overwrite
+def test_issue35_done_flags_give_the_trajectory_ids_episodes_on_collector_data(capacity):
+    """One env's collector batches, stored with and without their trajectory ids: the same
+    episodes (lengths, returns, storage rows), through episodes that straddle writes, truncations
+    and the circular overwrite; and the same pairs drawn."""
+    from tests.conftest import collect
+
+    with_ids = TrajectoryPairSampler(num_pairs=6, generator=torch.Generator().manual_seed(1))
+    from_done = TrajectoryPairSampler(num_pairs=6, generator=torch.Generator().manual_seed(1))
+    writes = []
+    for sampler in (with_ids, from_done):
+        storage = LazyTensorStorage(capacity)
+        writes.append(TensorDictReplayBuffer(storage=storage))
+        TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=6)
+    batches = list(collect(1, 3000, frames_per_batch=50, max_steps=70))
+    checked = 0
+    for batch in batches:
+        writes[0].extend(batch)
+        writes[1].extend(batch.exclude(("collector", "traj_ids")))
+        a, b = _episode_table(with_ids), _episode_table(from_done)
+        for x, y in zip(a, b):
+            assert torch.equal(x, y)
+        checked += a[0].numel()
+    assert from_done.num_episodes > 10 and checked > 300
+    assert from_done._open.keys() <= {from_done._stream_id}, "at most the stream's open episode"
+    for _ in range(3):
+        a, b = with_ids.sample(writes[0].storage, 6), from_done.sample(writes[1].storage, 6)
+        assert torch.equal(a[0], b[0]) and all(torch.equal(a[1][k], b[1][k]) for k in a[1])
+
+
+def test_issue35_done_flags_need_an_episode_start_entry():
+    """Without trajectory ids and without a start entry, a rollout that ends open (no done) would be
+    stitched to the next one: refused, naming the fixes; start_key=None opts in to plain done runs."""
+    env = _readme_env(start=False)
+    storage = LazyTensorStorage(100)
+    sac_rb = TensorDictReplayBuffer(storage=storage)
+    TensorDictReplayBuffer(storage=storage, sampler=TrajectoryPairSampler(), batch_size=10)
+    with pytest.raises(ValueError, match=r"no \('collector', 'traj_ids'\).*'step_count'.*StepCounter.*Collector"):
+        sac_rb.extend(env.rollout(5))
+    storage = LazyTensorStorage(100)
+    sac_rb = TensorDictReplayBuffer(storage=storage)
+    runs = TrajectoryPairSampler(num_pairs=2, start_key=None)
+    TensorDictReplayBuffer(storage=storage, sampler=runs, batch_size=2)
+    steps = _episodes([2, 3, 4], [1.0, 2.0, 3.0]).exclude(("collector", "traj_ids"))
+    sac_rb.extend(steps[:7])  # two episodes, then two steps of the third (open)
+    sac_rb.extend(steps[7:])  # it goes on in the next write
+    assert runs.complete_episodes().lengths.tolist() == [2, 3, 4]
+    assert runs.complete_episodes().returns.tolist() == [1.0, 2.0, 3.0]
+
+
+def test_issue35_done_flags_state_roundtrip_mid_episode_and_errors():
+    storage = LazyTensorStorage(100)
+    sac_rb = TensorDictReplayBuffer(storage=storage)
+    sampler = TrajectoryPairSampler(num_pairs=2)
+    TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=2)
+    steps = _counted(_episodes([2, 4, 3], [1.0, 2.0, 3.0]), [0, 1, 0, 1, 2, 3, 0, 1, 2])
+    steps = steps.exclude(("collector", "traj_ids"))
+    sac_rb.extend(steps[:4])  # episode 0 whole, episode 1 open after 2 steps
+    restored = TrajectoryPairSampler(num_pairs=2)
+    TensorDictReplayBuffer(storage=storage, sampler=restored, batch_size=2)
+    restored.load_state_dict(sampler.state_dict())
+    sac_rb.extend(steps[4:])
+    for x, y in zip(_episode_table(sampler), _episode_table(restored)):
+        assert torch.equal(x, y)
+    assert sampler.complete_episodes().lengths.tolist() == [2, 4, 3]
+    # a [B, T] write without trajectory ids is refused as any non-flat write is
+    fresh = TensorDictReplayBuffer(storage=LazyTensorStorage(10), sampler=TrajectoryPairSampler(), batch_size=10)
+    with pytest.raises(ValueError, match="reshape"):
+        fresh.extend(steps[:4].reshape(2, 2))
+    # a non-finite return is named by its storage rows
+    bad = steps.clone()
+    bad["next", "reward"][1] = float("nan")
+    nan_rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), sampler=TrajectoryPairSampler(), batch_size=10)
+    nan_rb.extend(bad)
+    with pytest.raises(ValueError, match=r"stored episode 0 \(2 steps at storage rows \[0, 1\]"):
+        nan_rb.sample()

@@ -1,7 +1,8 @@
 """Storage-layout helpers shared by :class:`~torchrl_sors.FlatSteps` and :class:`~torchrl_sors.EpisodeIndex`.
 
-Private: the one read of stored rows, the grouping of a write's steps by trajectory id, the check
-that a write's steps can be tracked as episodes, and the messages of refused layouts.
+Private: the one read of stored rows, the grouping of a write's steps by trajectory id (or, without
+ids, by the done flags), the check that a write's steps can be tracked as episodes, and the
+messages of refused layouts.
 """
 
 from __future__ import annotations
@@ -79,6 +80,77 @@ def _layout_problem(name: str, groups: _Groups, done: torch.Tensor, start: torch
             "episode needs its own trajectory id."
         )
     return None
+
+
+def _run_ids(done: torch.Tensor, start: torch.Tensor | None) -> torch.Tensor:
+    """Episode numbers ``0, 1, ...`` of flat steps written without trajectory ids, in write order.
+
+    A new number begins after each done step and, where the start entry is known, at each start
+    step after the first row (the first row goes on with the open episode or starts anew, as the
+    episode index decides from its start entry, exactly as for a trajectory id).
+    """
+    new = torch.zeros_like(done)
+    new[1:] = done[:-1]
+    if start is not None:
+        new[1:] |= start[1:]
+    return new.long().cumsum(0)
+
+
+def _no_start_message(name: str, traj_key: NestedKey, start_key: NestedKey) -> str:
+    return (
+        f"{name}: the written steps hold no {traj_key!r} (trajectory ids) and no {start_key!r} (each episode's "
+        "first step), so their episodes could be read from the done flags only, and a rollout that ends without "
+        "done (env.rollout(max_steps=...) cut short) would be joined to the next one. Add StepCounter() to the "
+        "env (start_key='step_count', the default) or InitTracker() (start_key='is_init'), fill the buffer with a "
+        "Collector (it writes trajectory ids), or pass start_key=None to take episodes as the runs of written "
+        "steps that end at a done step, going on across writes."
+    )
+
+
+class _WrittenRows:
+    """The read of the written rows of :class:`~torchrl_sors.EpisodeIndex` (a base class of it).
+
+    ``_read_rows`` reads the entries the bookkeeping needs of each write. When the storage holds
+    no ``traj_key`` (a buffer filled with ``rb.extend(env.rollout(...))``, no collector), it
+    numbers the steps itself: episode ``_stream_id`` goes on from the last write, and a new number
+    begins after each done step and at each start step (:func:`_run_ids`), so that the bookkeeping
+    sees one trajectory id per episode. The written steps must be one env's, in time order: the
+    steps of several envs (a collector with ``track_traj_ids=False``) cannot be told apart.
+    Without a start entry it refuses (a rollout cut short without done would be joined to the
+    next one), unless ``start_key=None``.
+    """
+
+    def _empty(self) -> None:
+        super()._empty()
+        self._ids_from_done: bool | None = None  # the storage holds no traj_key (known at the first write)
+        self._stream_id = 0  # without trajectory ids: the number of the steps that go on with the open episode
+
+    def _read_stored(self, storage: Storage, index: torch.Tensor, keys: list) -> TensorDictBase:
+        return _read(storage, index, keys, type(self).__name__)
+
+    def _read_rows(self, storage: Storage, index: torch.Tensor, keys: list) -> TensorDictBase:
+        if self._ids_from_done is None:
+            by_tensordict = isinstance(getattr(storage, "_storage", None), TensorDictBase)
+            self._ids_from_done = by_tensordict and not _stores(storage, self.traj_key)
+        if not self._ids_from_done:
+            return self._read_stored(storage, index, keys)
+        traj_key = unravel_key(self.traj_key)
+        data = self._read_stored(storage, index, [key for key in keys if unravel_key(key) != traj_key])
+        n = data.numel()
+        if data.ndim != 1 or n == 0:
+            return data  # a non-flat write, which the bookkeeping refuses
+        reads_start = self.start_key is not None and unravel_key(self.start_key) in map(unravel_key, keys)
+        if self.start_key is not None and not reads_start:
+            raise ValueError(_no_start_message(type(self).__name__, self.traj_key, self.start_key))
+        for traj_id in [t for t in self._open if t != self._stream_id]:
+            del self._open[traj_id]  # closed by a start in an earlier write: no write goes on with it
+        done = data.get(self.done_key).reshape(n, -1).any(-1)
+        start = data.get(self.start_key).reshape(n, -1)[:, 0] if reads_start else None
+        start = start if start is None or start.dtype == torch.bool else start == 0
+        ids = self._stream_id + _run_ids(done, start)
+        self._stream_id = int(ids[-1]) + int(done[-1])
+        data.set(self.traj_key, ids)
+        return data
 
 
 def _non_flat_message(name: str, shape: tuple) -> str:

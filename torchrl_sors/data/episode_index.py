@@ -17,7 +17,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data.replay_buffers import Storage
 
-from torchrl_sors.data._episode_layout import _read, _unseen_rows_message
+from torchrl_sors.data._episode_layout import _read, _unseen_rows_message, _WrittenRows
 from torchrl_sors.data.episode_table import EpisodeTable, _OpenEpisode
 from torchrl_sors.data.flat_steps import FlatSteps
 
@@ -31,7 +31,7 @@ class CompleteEpisodes(NamedTuple):
     returns: torch.Tensor  #: ``[n]`` float64, sparse return ``sum_t discount**t r_t`` per episode
 
 
-class EpisodeIndex(EpisodeTable):
+class EpisodeIndex(_WrittenRows, EpisodeTable):
     """Tracks which steps of a replay storage form complete, intact episodes, and their sparse returns.
 
     The bookkeeping shared by the episode samplers (:class:`~torchrl_sors.TrajectoryPairSampler`,
@@ -70,6 +70,14 @@ class EpisodeIndex(EpisodeTable):
     whose first step of an open episode is not its next count breaks that episode). Without that
     entry, call :meth:`drop_open_episodes` whenever the collector or env is replaced (the trainer
     does so at every ``train()``) or after a refused write.
+
+    **Without trajectory ids** (a buffer filled with ``rb.extend(env.rollout(...))`` of one env,
+    no collector): when the storage holds no ``traj_key``, an episode is a run of consecutive
+    written steps that ends at a ``done_key`` step (or before a start step); the steps after the
+    last done are the open episode, which the next write goes on with. The written steps must be
+    one env's, in time order (several envs' steps cannot be told apart, and a ``[num_envs, T]``
+    write is refused), and a start entry is needed: without it, a rollout cut short without done
+    would be joined to the next one (refused, unless ``start_key=None``).
 
     **Threads.** :attr:`lock` (a re-entrant lock) guards the bookkeeping: :meth:`mark_update`,
     :meth:`sample`, :meth:`state_dict`, :meth:`load_state_dict` and the queries below take it, and
@@ -210,12 +218,13 @@ class EpisodeIndex(EpisodeTable):
         if bad.any():
             position = int(bad.nonzero()[0])
             rows, _ = self.episode_steps(torch.tensor([position]))
-            steps = _read(storage, rows, [self.traj_key, self.reward_key], name)
+            keys = [self.reward_key] if self._ids_from_done else [self.traj_key, self.reward_key]
+            steps = _read(storage, rows, keys, name)
             reward = steps.get(self.reward_key).reshape(rows.numel(), -1)
             at = (~torch.isfinite(reward)).any(-1).nonzero().squeeze(-1).tolist()
-            traj = int(steps.get(self.traj_key).reshape(-1)[0])
+            traj = "" if self._ids_from_done else f"trajectory id {int(steps.get(self.traj_key).reshape(-1)[0])}, "
             raise ValueError(
-                f"{name}: stored episode {position} (trajectory id {traj}, {rows.numel()} steps at storage rows "
+                f"{name}: stored episode {position} ({traj}{rows.numel()} steps at storage rows "
                 f"{rows[:3].tolist()}...) has the sparse return {float(stored.returns[position])}: its "
                 f"{self.reward_key!r} is not finite at step(s) {at[:5]}. {use} compares returns, which a "
                 "non-finite return cannot take part in (NaN compares false): fix the env's reward."
@@ -337,6 +346,8 @@ class EpisodeIndex(EpisodeTable):
             }
             if self._generator is not None:
                 state["generator"] = self._generator.get_state()
+            if self._ids_from_done:  # no trajectory ids stored: the number the next write goes on with
+                state["stream_id"] = self._stream_id
             return state
 
     def load_state_dict(self, state_dict: dict) -> None:
@@ -366,6 +377,7 @@ class EpisodeIndex(EpisodeTable):
                 broken=bool(state_dict["open_broken"][i]),
                 chunks=[slots[i]],
             )
+        self._stream_id = int(state_dict.get("stream_id", 0))
         if "generator" in state_dict:
             if self._generator is None:
                 self._generator = torch.Generator()

@@ -8,7 +8,7 @@ from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
 
-from torchrl_sors.data._episode_layout import _group_steps, _layout_problem
+from torchrl_sors.data._episode_layout import _group_steps, _layout_problem, _no_start_message, _run_ids
 
 __all__ = ["FlatSteps"]
 
@@ -28,7 +28,9 @@ class FlatSteps(Transform):
       ``Collector(batched_env, ..., replay_buffer=rb)`` extends the buffer with, is written flat:
       env after env, each env's steps in time order (as TorchRL's ``FlattenTensorDict`` does); the
       collector's trajectory ids keep each env's episodes apart. One step (batch ``[]``, ``rb.add``)
-      is written as it is;
+      is written as it is; flat steps without trajectory ids (``rb.extend(env.rollout(...))``) are
+      taken as the samplers take them (episodes from the done flags, see
+      :class:`~torchrl_sors.EpisodeIndex`), and need a start entry unless ``start_key=None``;
     - the steps are checked as an :class:`~torchrl_sors.EpisodeIndex` checks them (the trajectory id, done and
       reward entries present; within the write no trajectory id starts a new episode after its
       first step or goes on after its end): a refused write raises before anything is stored.
@@ -99,18 +101,26 @@ class FlatSteps(Transform):
         n = steps.numel()
         required = [self.traj_key, self.done_key, self.reward_key]
         missing = [key for key in required if steps.get(key, None) is None]
-        if missing:
+        if missing and (missing != [self.traj_key] or tensordict.ndim > 1):
             raise KeyError(
                 f"FlatSteps: the written data lacks {', '.join(map(str, missing))}, which the episode samplers "
-                f"read. Trajectory ids come from a Collector (track_traj_ids=True, the default). Entries "
-                f"present: {', '.join(sorted(map(str, steps.keys(True, True))))}."
+                "read. Trajectory ids come from a Collector (track_traj_ids=True, the default); without them, "
+                "only flat writes of one env's consecutive steps (rb.extend(env.rollout(...)) of an unbatched "
+                "env) can be tracked, from the done flags: a [num_envs, T] write needs them to keep the envs' "
+                f"episodes apart. Entries present: {', '.join(sorted(map(str, steps.keys(True, True))))}."
             )
         start = None if self.start_key is None else steps.get(self.start_key, None)
         if start is not None:
             start = start.reshape(n, -1)[:, 0]
             start = start if start.dtype == torch.bool else start == 0
         done = steps.get(self.done_key).reshape(n, -1).any(-1)
-        problem = _layout_problem("FlatSteps", _group_steps(steps.get(self.traj_key).reshape(n)), done, start)
+        if missing:  # flat steps without trajectory ids: the samplers number them from the done flags
+            if start is None and self.start_key is not None:
+                raise ValueError(_no_start_message("FlatSteps", self.traj_key, self.start_key))
+            traj = _run_ids(done, start)
+        else:
+            traj = steps.get(self.traj_key).reshape(n)
+        problem = _layout_problem("FlatSteps", _group_steps(traj), done, start)
         if problem is not None:
             raise ValueError(problem)
         return steps

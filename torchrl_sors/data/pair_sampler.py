@@ -17,7 +17,7 @@ __all__ = ["TrajectoryPairSampler"]
 def _read(storage: Storage, index: torch.Tensor, keys: list) -> TensorDictBase:
     """Reads only ``keys`` of the rows ``index``, on the CPU: the sampler's one read of the storage.
 
-    The pair sampler reads through this module-level name (see ``_read_rows``), so that code
+    The pair sampler reads through this module-level name (see ``_read_stored``), so that code
     which wraps it here, e.g. to count the rows its bookkeeping reads, keeps working.
     """
     return episode_index._read(storage, index, keys, "TrajectoryPairSampler")
@@ -153,7 +153,7 @@ class TrajectoryPairSampler(EpisodeIndex):
             start_key=start_key,
         )
 
-    def _read_rows(self, storage: Storage, index: torch.Tensor, keys: list) -> TensorDictBase:
+    def _read_stored(self, storage: Storage, index: torch.Tensor, keys: list) -> TensorDictBase:
         return _read(storage, index, keys)
 
     def sample(self, storage: Storage, batch_size: int):
