@@ -3,6 +3,7 @@
 resumable keys; the run's record kept."""
 
 import hashlib
+import json
 import shutil
 from pathlib import Path
 
@@ -81,6 +82,21 @@ def test_a_rerun_with_a_larger_budget_extends_the_run_keeping_its_hydra_record(f
     saved = OmegaConf.load(run_dir / "config.yaml")
     assert (saved.total_steps, saved.buffer_size, saved.seed) == (1500, 1000, 0)
     assert {k: v for k, v in fingerprint(run_dir).items() if k.startswith(".hydra")} == hydra_record
+    # provenance: a line per start and stop, appended; the first start's lines are kept byte for byte
+    lines = (run_dir / "provenance.jsonl").read_text().splitlines()
+    assert lines[:2] == (finished / "provenance.jsonl").read_text().splitlines()
+    records = [json.loads(line) for line in lines]
+    assert [(r["event"], r.get("resumed_from_step"), r.get("step"), r.get("how")) for r in records] == [
+        ("start", None, None, None),
+        ("stop", None, 1000, "finished"),
+        ("start", 1000, None, None),
+        ("stop", None, 1000, "finished"),
+        ("start", 1000, None, None),
+        ("stop", None, 1500, "finished"),
+    ]
+    start = records[-2]
+    assert start["impl"]["sac_impl"] == "torchrl" and start["cpu"]["model"] and start["versions"]["torch"]
+    assert "torchrl_sors.train" in start["argv"] and "total_steps=1500" in start["overrides"]
 
 
 def test_a_resume_takes_the_implementation_keys_and_auto_spelled_out(finished, tmp_path):

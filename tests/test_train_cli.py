@@ -1,5 +1,6 @@
 """The trainer as a user runs it: `python -m torchrl_sors.train ...` in a subprocess."""
 
+import json
 import os
 import re
 import shutil
@@ -126,6 +127,11 @@ def test_sigterm_checkpoints_and_exits_then_resumes(tmp_path):
     assert "resume with resume=" in stdout
     assert (run_dir / "checkpoints" / "latest").exists()
     assert "done: 2500 env steps" in train(f"resume={run_dir}", cwd=tmp_path).stdout
+    # provenance.jsonl says how each part ended: the signal, then the finish (issue 35 item 7)
+    records = [json.loads(line) for line in (run_dir / "provenance.jsonl").read_text().splitlines()]
+    stops = [(r["how"], r["detail"]) for r in records if r["event"] == "stop"]
+    assert stops == [("signal", f"signal {int(signal.SIGTERM)}"), ("finished", None)]
+    assert records[2]["resumed_from_step"] == records[1]["step"] > 0
 
 
 @pytest.fixture(scope="module")
