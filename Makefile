@@ -9,6 +9,10 @@ ARGS ?=
 .PHONY: reproduce-halfcheetah-k stats check-results write-results reproduce-swimmer reproduce-ant reproduce-humanoid reproduce-hopper-td3
 
 HOPPER_100K := benchmarks/results/hopper_100k
+# The Hopper runs evaluate every 10k steps: the tables' columns are steps they evaluated (plot refuses others).
+HOPPER_STEPS := 20000,50000,70000,100000
+# Each table's "zero action" row (Hopper, Walker2d, Ant, Humanoid): `python benchmarks/untrained.py` writes it.
+REFERENCE := --reference benchmarks/results/untrained_returns.csv
 
 setup: .venv/.installed
 
@@ -45,7 +49,7 @@ reproduce-hopper: setup
 		reward.precision=fp32 reward.concurrent=false \
 		logger.wandb=disabled logger.progress=false hydra.sweep.dir=$(HOPPER_100K)/runs \
 		'hydra.sweep.subdir=$${sors_run_name:_}'  # the committed runs' names (only env, algo, seed vary)
-	$(PY) -m torchrl_sors.plot $(HOPPER_100K)/runs --ema 0.6 --steps 25000,50000,75000,100000 \
+	$(PY) -m torchrl_sors.plot $(HOPPER_100K)/runs --ema 0.6 --steps $(HOPPER_STEPS) $(REFERENCE) \
 		--out $(HOPPER_100K)/figure.png --table $(HOPPER_100K)/table.md
 
 # Issue 12's lines beside those: RRD and IRCR with SAC, 3 seeds each at 100k, then the figure and
@@ -54,7 +58,7 @@ reproduce-hopper-toolkit: setup
 	$(PY) -m torchrl_sors.train -m seed=0,1,2 reward=rrd,ircr agent=sac +env=hopper total_steps=100000 \
 		checkpoint_interval=10000 logger.wandb=disabled logger.progress=false hydra.sweep.dir=$(HOPPER_100K)/runs \
 		'hydra.sweep.subdir=$${sors_run_name:_}'
-	$(PY) -m torchrl_sors.plot $(HOPPER_100K)/runs --ema 0.6 --steps 25000,50000,75000,100000 \
+	$(PY) -m torchrl_sors.plot $(HOPPER_100K)/runs --ema 0.6 --steps $(HOPPER_STEPS) $(REFERENCE) \
 		--out $(HOPPER_100K)/figure.png --table $(HOPPER_100K)/table.md
 
 # Issue 22: TD3 with its own baseline on Hopper 100k, after the TD3 fixes and with the compiled TD3
@@ -65,7 +69,7 @@ reproduce-hopper-td3: setup
 		num_threads=1 checkpoint_interval=10000 logger.wandb=disabled logger.progress=false \
 		hydra.sweep.dir=$(HOPPER_100K)/runs_td3 'hydra.sweep.subdir=$${sors_run_name:_}'
 	$(PY) -m torchrl_sors.plot $(HOPPER_100K)/runs_td3 $(HOPPER_100K)/runs/hopper_sors_seed* $(HOPPER_100K)/runs/hopper_sac_seed* \
-		--ema 0.6 --steps 25000,50000,75000,100000 --details \
+		--ema 0.6 --steps $(HOPPER_STEPS) $(REFERENCE) --details \
 		--out $(HOPPER_100K)/figure_td3.png --table $(HOPPER_100K)/table_td3.md
 
 # Issue 13: delayed Walker2d-v5 and HalfCheetah-v5 at 200k env steps, 3 algos x 3 seeds each, then the
@@ -74,7 +78,8 @@ reproduce-hopper-td3: setup
 # Walker2d took 1.6 h on the 2-core machine, two runs at a time (SORS 21-50 min a run, SAC 11-12);
 # HalfCheetah took 2.3 h: SORS about 1 h a run (1000-step episodes: 80,000 rows per reward step), SAC 12-13 min.
 # SORS on HalfCheetah with each return from K random steps of the episode (reward.steps_per_episode=K),
-# seeds 0-2 at 200k beside the committed whole-episode runs; the plot shows both (sors_kK a line of its own).
+# seeds 0-2 at 200k beside the committed whole-episode runs of the same seeds 0-2 (runs/ has seeds 0-4 since
+# issue 22: the table compares like with like); the plot shows both (sors_kK a line of its own).
 K ?= 100
 # rliable's IQM, bootstrap CIs and probability of improvement over the committed reproductions
 STATS_AT := hopper=100000,walker2d=200000,halfcheetah=200000,humanoid=200000,swimmer=200000,ant=200000
@@ -88,8 +93,8 @@ reproduce-halfcheetah-k: setup
 	$(PY) -m torchrl_sors.train -m seed=0,1,2 algo=sors +env=halfcheetah total_steps=200000 num_threads=1 \
 		reward.steps_per_episode=$(K) checkpoint_interval=10000 logger.wandb=disabled logger.progress=false \
 		hydra.sweep.dir=benchmarks/results/halfcheetah_200k/runs_k$(K) 'hydra.sweep.subdir=$${sors_run_name:_}'
-	$(PY) -m torchrl_sors.plot benchmarks/results/halfcheetah_200k/runs benchmarks/results/halfcheetah_200k/runs_k$(K) \
-		--ema 0.6 --steps 50000,100000,150000,200000 --paper --details \
+	$(PY) -m torchrl_sors.plot benchmarks/results/halfcheetah_200k/runs/halfcheetah_*_seed[012] benchmarks/results/halfcheetah_200k/runs_k$(K) \
+		--ema 0.6 --steps 50000,100000,150000,200000 $(REFERENCE) --paper --details \
 		--out benchmarks/results/halfcheetah_200k/figure_k$(K).png --table benchmarks/results/halfcheetah_200k/table_k$(K).md
 
 # Issue 22: the same for Swimmer-v5, Ant-v5 and Humanoid-v5; SEEDS=3,4 adds seeds (HalfCheetah's five).
@@ -99,7 +104,7 @@ reproduce-walker2d reproduce-halfcheetah reproduce-swimmer reproduce-ant reprodu
 	$(PY) -m torchrl_sors.train -m seed=$(SEEDS) algo=sors,sac,sac_dense +env=$* total_steps=200000 num_threads=1 \
 		checkpoint_interval=10000 logger.wandb=disabled logger.progress=false hydra.sweep.dir=benchmarks/results/$*_200k/runs \
 		'hydra.sweep.subdir=$${sors_run_name:_}'
-	$(PY) -m torchrl_sors.plot benchmarks/results/$*_200k/runs --ema 0.6 --steps 50000,100000,150000,200000 --paper --details \
+	$(PY) -m torchrl_sors.plot benchmarks/results/$*_200k/runs --ema 0.6 --steps 50000,100000,150000,200000 $(REFERENCE) --paper --details \
 		--out benchmarks/results/$*_200k/figure.png --table benchmarks/results/$*_200k/table.md
 
 # Every committed table and every number the READMEs quote, regenerated from the committed CSVs and

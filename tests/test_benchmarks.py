@@ -107,3 +107,33 @@ def test_env_check_reports_the_v5_task_and_a_delay_that_keeps_every_episodes_ret
     bad = [sys.executable, str(BENCH / "env_check.py"), "--envs", "hoper"]
     fail = subprocess.run(bad, capture_output=True, text=True)
     assert fail.returncode != 0 and "'hoper'" in fail.stderr and "'hopper'" in fail.stderr
+
+
+def test_untrained_zero_action_returns_are_rolled_out_on_the_trainers_own_eval_env(tmp_path):
+    import csv
+
+    import torch
+    from omegaconf import OmegaConf
+
+    from tests.test_trainer import tiny_config
+    from torchrl_sors.trainer import Trainer
+
+    cfg = tiny_config(seed=1)
+    cfg.eval_episodes = 2
+    run_dir = tmp_path / "run"
+    trainer = Trainer(cfg, run_dir)  # its eval env, as the step-0 evaluation finds it
+    OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")
+    zero = torch.zeros(trainer.eval_env.action_spec.shape)
+    expected = []
+    for _ in range(cfg.eval_episodes):
+        td = trainer.eval_env.rollout(200, lambda td: td.set("action", zero.clone()), break_when_any_done=True)
+        expected.append((td["next", "dense_reward"].sum().item(), td.numel()))
+    out = tmp_path / "untrained.csv"
+    assert "hopper: zero action" in run("untrained.py", "--runs", str(run_dir), "--seeds", "1", "--out", str(out))
+    rows = list(csv.DictReader(out.open()))
+    assert list(rows[0]) == ["env", "policy", "seed", "episode", "return", "length"]
+    assert [(r["env"], r["policy"], r["seed"], r["episode"]) for r in rows] == [
+        ("hopper", "zero_action", "1", "0"), ("hopper", "zero_action", "1", "1")
+    ]  # fmt: skip
+    for row, (ret, length) in zip(rows, expected):
+        assert abs(float(row["return"]) - ret) < 1e-3 and int(row["length"]) == length
