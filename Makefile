@@ -49,8 +49,7 @@ reproduce-hopper: setup
 		reward.precision=fp32 reward.concurrent=false \
 		logger.wandb=disabled logger.progress=false hydra.sweep.dir=$(HOPPER_100K)/runs \
 		'hydra.sweep.subdir=$${sors_run_name:_}'  # the committed runs' names (only env, algo, seed vary)
-	$(PY) -m torchrl_sors.plot $(HOPPER_100K)/runs --ema 0.6 --steps $(HOPPER_STEPS) $(REFERENCE) \
-		--out $(HOPPER_100K)/figure.png --table $(HOPPER_100K)/table.md
+	$(MAKE) tables-hopper
 
 # Issue 12's lines beside those: RRD and IRCR with SAC, 3 seeds each at 100k, then the figure and
 # table of every line in runs/ (RRD 11-19 min and IRCR 6 min a run, two at a time). TD3: reproduce-hopper-td3.
@@ -58,8 +57,7 @@ reproduce-hopper-toolkit: setup
 	$(PY) -m torchrl_sors.train -m seed=0,1,2 reward=rrd,ircr agent=sac +env=hopper total_steps=100000 \
 		checkpoint_interval=10000 logger.wandb=disabled logger.progress=false hydra.sweep.dir=$(HOPPER_100K)/runs \
 		'hydra.sweep.subdir=$${sors_run_name:_}'
-	$(PY) -m torchrl_sors.plot $(HOPPER_100K)/runs --ema 0.6 --steps $(HOPPER_STEPS) $(REFERENCE) \
-		--out $(HOPPER_100K)/figure.png --table $(HOPPER_100K)/table.md
+	$(MAKE) tables-hopper
 
 # Issue 22: TD3 with its own baseline on Hopper 100k, after the TD3 fixes and with the compiled TD3
 # update: SORS + TD3 and TD3 on the delayed reward (hopper_delayed_td3_seedN), seeds 0-2, into
@@ -68,9 +66,7 @@ reproduce-hopper-td3: setup
 	$(PY) -m torchrl_sors.train -m seed=0,1,2 reward=sors,delayed agent=td3 +env=hopper total_steps=100000 \
 		num_threads=1 checkpoint_interval=10000 logger.wandb=disabled logger.progress=false \
 		hydra.sweep.dir=$(HOPPER_100K)/runs_td3 'hydra.sweep.subdir=$${sors_run_name:_}'
-	$(PY) -m torchrl_sors.plot $(HOPPER_100K)/runs_td3 $(HOPPER_100K)/runs/hopper_sors_seed* $(HOPPER_100K)/runs/hopper_sac_seed* \
-		--ema 0.6 --steps $(HOPPER_STEPS) $(REFERENCE) --details \
-		--out $(HOPPER_100K)/figure_td3.png --table $(HOPPER_100K)/table_td3.md
+	$(MAKE) tables-hopper-td3
 
 # Issue 13: delayed Walker2d-v5 and HalfCheetah-v5 at 200k env steps, 3 algos x 3 seeds each, then the
 # figure, the table and the comparison with the paper (benchmarks/results/ENV_200k/). Every run
@@ -93,9 +89,7 @@ reproduce-halfcheetah-k: setup
 	$(PY) -m torchrl_sors.train -m seed=0,1,2 algo=sors +env=halfcheetah total_steps=200000 num_threads=1 \
 		reward.steps_per_episode=$(K) checkpoint_interval=10000 logger.wandb=disabled logger.progress=false \
 		hydra.sweep.dir=benchmarks/results/halfcheetah_200k/runs_k$(K) 'hydra.sweep.subdir=$${sors_run_name:_}'
-	$(PY) -m torchrl_sors.plot benchmarks/results/halfcheetah_200k/runs/halfcheetah_*_seed[012] benchmarks/results/halfcheetah_200k/runs_k$(K) \
-		--ema 0.6 --steps 50000,100000,150000,200000 $(REFERENCE) --paper --details \
-		--out benchmarks/results/halfcheetah_200k/figure_k$(K).png --table benchmarks/results/halfcheetah_200k/table_k$(K).md
+	$(MAKE) tables-halfcheetah-k K=$(K)
 
 # Issue 22: the same for Swimmer-v5, Ant-v5 and Humanoid-v5; SEEDS=3,4 adds seeds (HalfCheetah's five).
 SEEDS ?= 0,1,2
@@ -104,8 +98,7 @@ reproduce-walker2d reproduce-halfcheetah reproduce-swimmer reproduce-ant reprodu
 	$(PY) -m torchrl_sors.train -m seed=$(SEEDS) algo=sors,sac,sac_dense +env=$* total_steps=200000 num_threads=1 \
 		checkpoint_interval=10000 logger.wandb=disabled logger.progress=false hydra.sweep.dir=benchmarks/results/$*_200k/runs \
 		'hydra.sweep.subdir=$${sors_run_name:_}'
-	$(PY) -m torchrl_sors.plot benchmarks/results/$*_200k/runs --ema 0.6 --steps 50000,100000,150000,200000 $(REFERENCE) --paper --details \
-		--out benchmarks/results/$*_200k/figure.png --table benchmarks/results/$*_200k/table.md
+	$(MAKE) tables-$*
 
 # Every committed table and every number the READMEs quote, regenerated from the committed CSVs and
 # compared (benchmarks/check_results.py; tests/test_check_results.py runs the same check);
@@ -115,3 +108,27 @@ check-results: setup
 
 write-results: setup
 	$(PY) benchmarks/check_results.py --write
+
+# The figures and tables of the committed runs, from their CSVs alone (no training): each reproduce
+# target ends with its own. Every table file's first line is the command that wrote it.
+.PHONY: tables tables-hopper tables-hopper-td3 tables-halfcheetah-k
+TASKS_200K := tables-walker2d tables-halfcheetah tables-swimmer tables-ant tables-humanoid
+tables: tables-hopper tables-hopper-td3 tables-halfcheetah-k $(TASKS_200K) stats
+
+tables-hopper: setup
+	$(PY) -m torchrl_sors.plot $(HOPPER_100K)/runs --ema 0.6 --steps $(HOPPER_STEPS) $(REFERENCE) \
+		--out $(HOPPER_100K)/figure.png --table $(HOPPER_100K)/table.md
+
+tables-hopper-td3: setup
+	$(PY) -m torchrl_sors.plot $(HOPPER_100K)/runs_td3 $(HOPPER_100K)/runs/hopper_sors_seed* $(HOPPER_100K)/runs/hopper_sac_seed* \
+		--ema 0.6 --steps $(HOPPER_STEPS) $(REFERENCE) --details \
+		--out $(HOPPER_100K)/figure_td3.png --table $(HOPPER_100K)/table_td3.md
+
+tables-halfcheetah-k: setup
+	$(PY) -m torchrl_sors.plot benchmarks/results/halfcheetah_200k/runs/halfcheetah_*_seed[012] benchmarks/results/halfcheetah_200k/runs_k$(K) \
+		--ema 0.6 --steps 50000,100000,150000,200000 $(REFERENCE) --paper --details \
+		--out benchmarks/results/halfcheetah_200k/figure_k$(K).png --table benchmarks/results/halfcheetah_200k/table_k$(K).md
+
+$(TASKS_200K): tables-%: setup
+	$(PY) -m torchrl_sors.plot benchmarks/results/$*_200k/runs --ema 0.6 --steps 50000,100000,150000,200000 $(REFERENCE) --paper --details \
+		--out benchmarks/results/$*_200k/figure.png --table benchmarks/results/$*_200k/table.md

@@ -219,8 +219,7 @@ def check_generated(path: Path, text: str, write: bool, tmp: Path) -> tuple[str,
         out, written = run_command(first.group(1), tmp)
         made = written.get("--table") or written.get("--out")
         fresh = made.read_text() if made is not None and made.suffix == ".md" else out
-        if not fresh.startswith("<!-- generated:"):
-            fresh = first.group(0) + fresh
+        fresh = first.group(0) + (GENERATED.sub("", fresh, count=1) if GENERATED.match(fresh) else fresh)
         if fresh != text:
             diffs.append(Difference(path, 1, f"differs from what `{first.group(1)}` writes now"))
         return (fresh if write else text), diffs

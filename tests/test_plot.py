@@ -181,8 +181,10 @@ def test_main_paper_needs_steps(multirun, runs, tmp_path, capsys):
     with pytest.raises(SystemExit):
         main([str(multirun), "--out", str(tmp_path / "f.png"), "--details"])
     assert "--details needs --steps" in capsys.readouterr().err
-    main([str(multirun), "--out", str(tmp_path / "f.png"), "--details", "--steps", "2000", "--nearest-before"])
-    assert (tmp_path / "f.md").read_text() == "\n".join(
+    args = [str(multirun), "--out", str(tmp_path / "f.png"), "--details", "--steps", "2000", "--nearest-before"]
+    main(args)
+    header = f"<!-- generated: python -m torchrl_sors.plot {' '.join(args)} -->\n"  # how the file was made
+    assert (tmp_path / "f.md").read_text() == header + "\n".join(
         [table(runs, [2000], nearest_before=True), per_seed(runs, [2000], nearest_before=True), diagnostics(runs)]
     )
 
@@ -192,7 +194,8 @@ def test_main_writes_png_and_table(multirun, runs, tmp_path, capsys):
     main([str(multirun), "--out", str(out), "--ema", "0.6", "--steps", "2000,4000", "--nearest-before"])
     data = out.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 1000
-    md = out.with_suffix(".md").read_text()
+    header, md = out.with_suffix(".md").read_text().split("\n", 1)
+    assert header.startswith("<!-- generated: python -m torchrl_sors.plot ") and "--ema 0.6" in header
     assert md == table(runs, [2000, 4000], nearest_before=True)
     assert md in capsys.readouterr().out
 

@@ -219,7 +219,9 @@ def test_rule_f_the_aggregate_says_its_seeds_and_anchors(tmp_path):
                 write_run(tmp_path / f"{env}_{method}_{seed}", env, method, seed, [(1000, 100.0 * (i + 1))])
     out = tmp_path / "stats.md"
     main([str(tmp_path), "--at", "hopper=1000,halfcheetah=1000", "--reps", "100", "--out", str(out)])
-    text = out.read_text()
+    header, text = out.read_text().split("\n", 1)
+    command = f"python -m torchrl_sors.stats {tmp_path} --at hopper=1000,halfcheetah=1000 --reps 100 --out {out}"
+    assert header == f"<!-- generated: {command} -->"  # the file says how it was made
     anchors = table(text, "= 0)")
     assert anchors["hopper"][1] == "3, 5, 7"
     assert anchors["halfcheetah"][1] == "SORS 0-2; SAC (delayed reward) 0-2; SAC (dense reward) 1-3"

@@ -43,6 +43,8 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import shlex
+import sys
 import warnings
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -660,6 +662,17 @@ def _steps_arg(text: str) -> list[int]:
     return steps
 
 
+def generated_header(module: str, argv: list[str]) -> str:
+    """The first line of a file that ``python -m MODULE ARGV`` wrote: the command that makes it again
+    (``benchmarks/check_results.py`` reruns it and compares).
+
+    Examples:
+        >>> generated_header("torchrl_sors.plot", ["runs", "--steps", "100000"])
+        '<!-- generated: python -m torchrl_sors.plot runs --steps 100000 -->\\n'
+    """
+    return f"<!-- generated: python -m {module} {shlex.join(argv)} -->\n"
+
+
 def main(argv=None) -> None:
     """Command-line entry point: ``python -m torchrl_sors.plot RUN_DIR... [options]`` (see the module docstring)."""
     parser = argparse.ArgumentParser(prog="python -m torchrl_sors.plot", description=(__doc__ or "").split("\n")[0])
@@ -698,6 +711,7 @@ def main(argv=None) -> None:
         help="a fixed policy's returns (env,policy,seed,episode,return,length; benchmarks/untrained.py): "
         "a row per policy in the tables of its envs (repeatable)",
     )
+    argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
     args = parser.parse_args(argv)
     for flag in ("paper", "details"):
         if getattr(args, flag) and not args.steps:
@@ -723,7 +737,7 @@ def main(argv=None) -> None:
         parser.error(str(err))
     table_path = args.table or args.out.with_suffix(".md")
     table_path.parent.mkdir(parents=True, exist_ok=True)
-    table_path.write_text(text)
+    table_path.write_text(generated_header("torchrl_sors.plot", argv) + text)  # the file says how it was made
     print(text, end="")
     if args.details:  # printed only: the table file keeps the results
         print("\n" + provenance(runs), end="")

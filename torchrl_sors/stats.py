@@ -5,8 +5,10 @@ Usage::
     python -m torchrl_sors.stats RUN_DIR_OR_PARENT... --at hopper=100000,walker2d=200000 [--reps 2000]
                                  [--out stats.md]
 
-Each run's score is its last evaluation at or before its env's ``--at`` step (as the plot's tables
-read it; ``python -m torchrl_sors.plot`` finds the runs the same way). The paper's three lines are
+Each run's score is its last evaluation at or before its env's ``--at`` step. The runs are found as
+``python -m torchrl_sors.plot`` finds them, and refused as it refuses them: the runs of one line must
+differ only in their seed (:func:`~torchrl_sors.plot.check_groups`). The ``--out`` file's first line
+is the command that made it. The paper's three lines are
 read: SORS, SAC on the delayed reward (SAC-delayed) and SAC on the dense reward (SAC-dense). The rules:
 
 * Per task (env) and method, on all its seeds: mean +- the population std (``ddof=0``, the plot's
@@ -38,11 +40,12 @@ command stops at once, saying so.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from torchrl_sors.plot import LABELS, _groups, _values_at, load_runs
+from torchrl_sors.plot import LABELS, _groups, _values_at, check_groups, generated_header, load_runs
 
 __all__ = ["FEW", "aggregate_table", "env_scores", "env_seeds", "main"]
 
@@ -259,6 +262,7 @@ def main(argv=None) -> None:
     parser.add_argument("--at", type=_at_arg, required=True, help="each env's step, e.g. hopper=100000")
     parser.add_argument("--reps", type=int, default=2000, help="bootstrap replications (default 2000)")
     parser.add_argument("--out", type=Path, help="markdown file to write (also printed)")
+    argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
     args = parser.parse_args(argv)
     try:  # the optional dependency, before any run is read
         import rliable.library  # noqa: F401
@@ -272,7 +276,10 @@ def main(argv=None) -> None:
     missing = [p for p in args.paths if not Path(p).exists()]
     if missing:
         parser.error(f"no such path: {', '.join(missing)}")
-    runs = load_runs(args.paths)
+    try:  # a line's runs must differ only in their seed, as in the plot's tables
+        runs = check_groups(load_runs(args.paths))
+    except ValueError as err:
+        parser.error(str(err))
     scores, seeds = _collect(runs, args.at)
     if not scores:
         parser.error(f"no SORS or SAC runs with an evaluation at or before --at under: {', '.join(args.paths)}")
@@ -281,7 +288,7 @@ def main(argv=None) -> None:
     text += aggregate_table(scores, seeds=seeds, reps=args.reps)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text)
+        args.out.write_text(generated_header("torchrl_sors.stats", argv) + text)
     print(text, end="")
 
 
