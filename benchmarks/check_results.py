@@ -24,6 +24,9 @@ markers, all HTML comments (invisible where the markdown is rendered):
       ``min``, ``max``, ``n``, ``seeds`` (the values in seed order, written ``a / b / c``), ``sum``.
   ``ratio RUNS_A RUNS_B [METRIC] STEP`` / ``ratios RUNS_A RUNS_B [METRIC] STEP``
       the ratio of the two groups' means, or seed by seed (``a / b / c``).
+  ``reference ENV POLICY STAT [CSV]``
+      a fixed policy's returns (default ``benchmarks/results/untrained_returns.csv``, written by
+      ``benchmarks/untrained.py``): STAT over the per-seed mean returns (``zero_action``).
 
   A file may name its globs once, ``<!-- q-runs: SORS=benchmarks/results/ant_200k/runs/ant_sors_seed* -->``
   (several ``NAME=GLOB`` separated by spaces), and then write ``<!--q mean SORS 200000-->``.
@@ -146,6 +149,20 @@ def _scalar(run: Path, metric: str, step: str) -> float:
     return values[int(step)]
 
 
+def _reference(env: str, policy: str, path: str) -> np.ndarray:
+    """Each seed's mean return of ``policy`` on ``env`` in a ``benchmarks/untrained.py`` CSV, in seed order."""
+    import csv
+
+    seeds: dict[int, list[float]] = {}
+    with (ROOT / path).open(newline="") as f:
+        for row in csv.DictReader(f):
+            if (row["env"], row["policy"]) == (env, policy):
+                seeds.setdefault(int(row["seed"]), []).append(float(row["return"]))
+    if not seeds:
+        raise ValueError(f"{path} has no rows of env={env} policy={policy}")
+    return np.array([np.mean(seeds[s]) for s in sorted(seeds)])
+
+
 def evaluate(query: str) -> list[float]:
     """The value(s) a ``<!--q QUERY-->`` marker names."""
     words = query.split()
@@ -160,9 +177,13 @@ def evaluate(query: str) -> list[float]:
         if len(va) != len(vb):
             raise ValueError(f"ratios of {len(va)} and {len(vb)} runs")
         return list(va / vb)
-    pattern, *rest = rest
-    metric, step = rest if len(rest) == 2 else ["eval/true_return", *rest]
-    values = np.array([_scalar(r, metric, step) for r in _runs(pattern)])
+    if stat == "reference":  # a fixed policy's returns (benchmarks/untrained.py): per-seed means
+        env, policy, stat, *path = rest
+        values = _reference(env, policy, path[0] if path else "benchmarks/results/untrained_returns.csv")
+    else:
+        pattern, *rest = rest
+        metric, step = rest if len(rest) == 2 else ["eval/true_return", *rest]
+        values = np.array([_scalar(r, metric, step) for r in _runs(pattern)])
     stats = {
         "mean": lambda v: [v.mean()],
         "std": lambda v: [v.std()],
