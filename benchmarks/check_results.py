@@ -23,7 +23,8 @@ markers, all HTML comments (invisible where the markdown is rendered):
       logged (``last``: each run's last row). ``STAT``: ``mean``, ``std`` (population, ``ddof=0``),
       ``min``, ``max``, ``n``, ``seeds`` (the values in seed order, written ``a / b / c``), ``sum``.
   ``ratio RUNS_A RUNS_B [METRIC] STEP`` / ``ratios RUNS_A RUNS_B [METRIC] STEP``
-      the ratio of the two groups' means, or seed by seed (``a / b / c``).
+      the ratio of the two groups' means, or seed by seed (``a / b / c``); ``diff RUNS_A RUNS_B ...``
+      the difference of their means.
   ``reference ENV POLICY STAT [CSV]``
       a fixed policy's returns (default ``benchmarks/results/untrained_returns.csv``, written by
       ``benchmarks/untrained.py``): STAT over the per-seed mean returns (``zero_action``).
@@ -167,13 +168,15 @@ def evaluate(query: str) -> list[float]:
     """The value(s) a ``<!--q QUERY-->`` marker names."""
     words = query.split()
     stat, rest = words[0], words[1:]
-    if stat in ("ratio", "ratios"):
+    if stat in ("ratio", "ratios", "diff"):
         a, b, *rest = rest
         metric, step = rest if len(rest) == 2 else ["eval/true_return", *rest]
         va = np.array([_scalar(r, metric, step) for r in _runs(a)])
         vb = np.array([_scalar(r, metric, step) for r in _runs(b)])
         if stat == "ratio":
             return [va.mean() / vb.mean()]
+        if stat == "diff":
+            return [va.mean() - vb.mean()]
         if len(va) != len(vb):
             raise ValueError(f"ratios of {len(va)} and {len(vb)} runs")
         return list(va / vb)
@@ -194,7 +197,8 @@ def evaluate(query: str) -> list[float]:
         "seeds": list,
     }
     if stat not in stats:
-        raise ValueError(f"unknown statistic {stat!r}; expected one of {', '.join([*stats, 'ratio', 'ratios'])}")
+        known = ", ".join([*stats, "ratio", "ratios", "diff", "reference"])
+        raise ValueError(f"unknown statistic {stat!r}; expected one of {known}")
     return stats[stat](values)
 
 
