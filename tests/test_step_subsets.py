@@ -111,3 +111,231 @@ def test_a_run_with_step_subsets_updates_the_reward_and_the_agent(tmp_path):
     assert trainer.reward_updates > 0 and trainer.agent_updates > 0
     sample = trainer.reward.pairs.sample_pairs(trainer.storage)
     assert torch.bincount(sample["episode_id"]).max() <= 16
+
+
+# ---- reward.subset_draw=stratified: one step per stratum, weighted by the stratum's length ------------------
+
+
+def _strata(T: int, K: int) -> torch.Tensor:
+    """The boundaries floor(i * S / ...) of an episode of T steps cut into S = min(K, T) strata."""
+    S = min(K, T)
+    return torch.tensor([i * T // S for i in range(S + 1)])
+
+
+def test_stratified_draw_takes_one_step_in_each_stratum_weighted_by_its_length():
+    from torchrl_sors.data._episode_layout import _stratified_steps
+
+    gen = torch.Generator().manual_seed(0)
+    for K in (1, 7, 100):
+        length = torch.arange(1, 301)
+        episode_id, step, weight = _stratified_steps(length, K, gen, "cpu")
+        assert torch.equal(torch.bincount(episode_id, minlength=300), length.clamp(max=K))
+        sums = torch.zeros(300, dtype=torch.float64).index_add_(0, episode_id, weight.double())
+        assert torch.equal(sums, length.double())  # the weights sum to T, exactly, for every episode
+        for e, T in enumerate(length.tolist()):
+            bounds, s = _strata(T, K), step[episode_id == e]
+            assert ((s >= bounds[:-1]) & (s < bounds[1:])).all()  # one step in each stratum, in time order
+            torch.testing.assert_close(weight[episode_id == e], bounds.diff().float())
+            if T <= K:  # an episode of at most K steps gives all its steps, weight 1 each
+                assert torch.equal(s, torch.arange(T)) and (weight[episode_id == e] == 1).all()
+
+
+def _estimates(draw, length, reward, K, gen, **kw):
+    """Each episode's estimated return sum_t w_t r_t from one draw of ``draw``; ``reward(t, T)``: the
+    known reward of step t of an episode of T steps."""
+    from torchrl_sors.data._episode_layout import _subset_steps
+
+    if draw is _subset_steps:
+        episode_id, step, size = draw(length, K, gen, "cpu")
+        weight = (length / size)[episode_id]
+    else:
+        episode_id, step, weight = draw(length, K, gen, "cpu", **kw)
+    r = reward(step.double(), length[episode_id].double())
+    return torch.zeros(len(length), dtype=torch.float64).index_add_(0, episode_id, weight.double() * r)
+
+
+def _reward(t, T):  # a known per-step reward, not constant within any stratum
+    return torch.sin(t * 0.37) + (t % 5) * 0.3 + t / T
+
+
+def _true_return(reward, T: int) -> torch.Tensor:
+    return reward(torch.arange(T, dtype=torch.float64), torch.tensor(float(T))).sum()
+
+
+@pytest.mark.parametrize("common", [None, 2])
+def test_the_stratified_estimate_is_unbiased(common):
+    from torchrl_sors.data._episode_layout import _stratified_steps
+
+    lengths, K, draws = [37, 1000, 23, 10, 6, 1], 10, 20_000  # T not divisible by K, T = K, T < K
+    length = torch.tensor(lengths).repeat(draws)  # 20k independent draws of each episode (pairs: 3 per row)
+    kw = {} if common is None else {"common": common}
+    est = _estimates(_stratified_steps, length, _reward, K, torch.Generator().manual_seed(1), **kw).view(draws, -1)
+    for e, T in enumerate(lengths):
+        true = _true_return(_reward, T)
+        if T <= K:
+            torch.testing.assert_close(est[:, e], true.expand(draws))  # all steps: exact
+            continue
+        assert est[:, e].std() > 0.1  # the estimate varies with the draw
+        se = est[:, e].std() / draws**0.5
+        assert (est[:, e].mean() - true).abs() < 4 * se, (T, est[:, e].mean(), true, se)
+
+
+def test_stratified_has_a_lower_variance_than_uniform_on_a_smooth_reward():
+    from torchrl_sors.data._episode_layout import _stratified_steps, _subset_steps
+
+    def smooth(t, T):  # monotone: stratification cannot do worse than uniform
+        return (t / (T - 1)) ** 2
+
+    length, gen = torch.full((5000,), 1000), torch.Generator().manual_seed(2)
+    uniform = _estimates(_subset_steps, length, smooth, 10, gen)
+    stratified = _estimates(_stratified_steps, length, smooth, 10, gen)
+    true = _true_return(smooth, 1000)
+    assert (uniform.mean() - true).abs() < 4 * uniform.std() / 5000**0.5  # both unbiased ...
+    assert (stratified.mean() - true).abs() < 4 * stratified.std() / 5000**0.5
+    assert stratified.var() < 0.05 * uniform.var()  # ... stratified with a small share of the variance
+
+
+def _offsets_agree(steps_a, T_a, steps_b, T_b, K) -> bool:
+    """Whether one u in [0, 1) per stratum gives both episodes' steps: start_i + floor(u * len_i)."""
+    if T_a <= K or T_b <= K:
+        return True  # an episode of at most K steps takes all of them, whatever u
+    ba, bb = _strata(T_a, K), _strata(T_b, K)
+    lo_a, len_a = (steps_a - ba[:-1]).double(), ba.diff().double()
+    lo_b, len_b = (steps_b - bb[:-1]).double(), bb.diff().double()
+    # u lies in [off / len, (off + 1) / len) for each: the two intervals must meet in every stratum
+    low, high = torch.maximum(lo_a / len_a, lo_b / len_b), torch.minimum((lo_a + 1) / len_a, (lo_b + 1) / len_b)
+    return bool((low < high).all())
+
+
+@pytest.mark.parametrize("k", [2, 4])
+@pytest.mark.parametrize("common", [True, False])
+def test_common_offsets_share_the_in_stratum_fractions_within_a_pair_or_group(hopper_steps, k, common):
+    K = 5
+    kw = {"steps_per_episode": K, "subset_draw": "stratified", "common_offsets": common}
+    gen = torch.Generator().manual_seed(5)
+    if k == 2:
+        sampler = TrajectoryPairSampler(num_pairs=30, num_members=2, generator=gen, **kw)
+        draw = sampler.sample_pairs
+    else:
+        sampler = TrajectoryGroupSampler(num_groups=15, group_size=k, num_members=2, generator=gen, **kw)
+        draw = sampler.sample_groups
+    storage = _stored(hopper_steps, sampler)
+    sample = draw(storage)
+    lengths = dict(zip(*[t.tolist() for t in hopper_steps["collector", "traj_ids"].unique(return_counts=True)]))
+    episodes = []
+    for e in range(int(sample["episode_id"].max()) + 1):
+        ep = sample[sample["episode_id"] == e]
+        T = lengths[int(ep["collector", "traj_ids"][0])]
+        steps = ep["step_count"].reshape(-1)
+        torch.testing.assert_close(ep["return_scale"].sum(), torch.tensor(float(T)))  # weights sum to T
+        episodes.append((steps, T))
+    agree = [
+        _offsets_agree(*episodes[g * k + a], *episodes[g * k + b], K)
+        for g in range(len(episodes) // k)
+        for a in range(k)
+        for b in range(a + 1, k)
+        if min(episodes[g * k + a][1], episodes[g * k + b][1]) > K
+    ]
+    assert len(agree) > 20
+    assert all(agree) if common else not all(agree)
+
+
+def test_common_offsets_give_episodes_of_one_length_the_same_steps():
+    from torchrl_sors.data._episode_layout import _stratified_steps
+
+    gen = torch.Generator().manual_seed(3)
+    length = torch.tensor([1000, 1000, 1000, 1000, 999, 1000])
+    _, step, _ = _stratified_steps(length, 100, gen, "cpu", common=2)
+    step = step.view(6, 100)
+    assert torch.equal(step[0], step[1]) and torch.equal(step[2], step[3])  # the same u within each pair
+    assert not torch.equal(step[0], step[2])  # a new u for every pair
+    assert not torch.equal(step[4], step[5])  # the same u, different strata: floor(u * len_i) can differ
+    _, step, _ = _stratified_steps(length[:4], 100, gen, "cpu", common=4)
+    assert (step.view(4, 100) == step.view(4, 100)[0]).all()  # and within a group of 4
+    _, step, _ = _stratified_steps(length[:2], 100, gen, "cpu")
+    assert not torch.equal(step[:100], step[100:])  # without common offsets: independent
+
+
+def test_stratified_subsets_refuse_what_they_do_not_support():
+    stratified = {"steps_per_episode": 8, "subset_draw": "stratified"}
+    for make in (TrajectoryPairSampler, TrajectoryGroupSampler):
+        with pytest.raises(ValueError, match="steps_per_episode=8 .* discount=0.99"):
+            make(discount=0.99, **stratified)
+        with pytest.raises(ValueError, match="steps_per_episode=0 must be a positive integer"):
+            make(steps_per_episode=0, subset_draw="stratified")
+        with pytest.raises(ValueError, match="steps_per_episode=-3 must be a positive integer"):
+            make(steps_per_episode=-3, subset_draw="stratified")
+        with pytest.raises(ValueError, match="common_offsets=True .* subset_draw='stratified'.*'uniform'"):
+            make(steps_per_episode=8, common_offsets=True)
+        with pytest.raises(ValueError, match="subset_draw='stratified' .* steps_per_episode=None"):
+            make(subset_draw="stratified")
+        with pytest.raises(ValueError, match="subset_draw='halton'.*'uniform' or 'stratified'"):
+            make(steps_per_episode=8, subset_draw="halton")
+        with pytest.raises(ValueError, match="common_offsets=1 must be True or False"):
+            make(common_offsets=1, **stratified)
+
+
+def test_the_config_validates_the_subset_draw():
+    from torchrl_sors.config import RewardConfig
+
+    with pytest.raises(ValueError, match=r"reward.subset_draw='halton'.*uniform, stratified"):
+        RewardConfig(steps_per_episode=8, subset_draw="halton")
+    with pytest.raises(ValueError, match=r"reward.common_offsets=true .* reward.subset_draw=stratified.*uniform"):
+        RewardConfig(steps_per_episode=8, common_offsets=True)
+    with pytest.raises(ValueError, match=r"reward.subset_draw=stratified .* reward.steps_per_episode=None"):
+        RewardConfig(subset_draw="stratified")
+    with pytest.raises(ValueError, match=r"steps_per_episode=0 is invalid"):
+        RewardConfig(steps_per_episode=0, subset_draw="stratified")
+    with pytest.raises(ValueError, match=r"reward.common_offsets='yes' must be true or false"):
+        RewardConfig(steps_per_episode=8, subset_draw="stratified", common_offsets="yes")
+    assert RewardConfig().subset_draw == "uniform" and RewardConfig().steps_per_episode is None  # the defaults
+    cfg = TrainConfig(env=tiny_config().env, preset=Preset.paper)
+    cfg.reward.steps_per_episode, cfg.reward.subset_draw, cfg.reward.common_offsets = 8, "stratified", True
+    with pytest.raises(ValueError, match=r"reward.steps_per_episode=8 .* reward.discount=0.99 \(preset=paper\)"):
+        apply_preset(cfg)
+
+
+def test_the_stratified_draw_reaches_the_samplers_and_the_offline_settings():
+    from torchrl_sors.config import RewardConfig
+    from torchrl_sors.envs import make_env
+    from torchrl_sors.rewards.offline import SETTINGS
+    from torchrl_sors.rewards.sors import SORSReward
+
+    assert SETTINGS["k100"] == {"steps_per_episode": 100}  # uniform, as before
+    for k in (50, 100, 200):
+        assert SETTINGS[f"s{k}"] == {"steps_per_episode": k, "subset_draw": "stratified"}
+        assert SETTINGS[f"s{k}c"] == {"steps_per_episode": k, "subset_draw": "stratified", "common_offsets": True}
+    cfg = tiny_config()
+    env = make_env(cfg.env, seed=0)
+    for group_size, num_pairs in ((2, 10), (4, 5)):
+        rc = RewardConfig(
+            steps_per_episode=16,
+            subset_draw="stratified",
+            common_offsets=True,
+            discount=1.0,
+            group_size=group_size,
+            num_pairs=num_pairs,
+            per_member_pairs=True,
+            arch=Preset.released,
+            precision="fp32",
+            kernel="autograd",
+        )
+        reward = SORSReward(env, LazyTensorStorage(100), rc, capacity=100)
+        assert (reward.pairs.steps_per_episode, reward.pairs.subset_draw, reward.pairs.common_offsets) == (
+            16,
+            "stratified",
+            True,
+        )
+        assert "subset_draw='stratified'" in repr(reward.pairs) and "common_offsets=True" in repr(reward.pairs)
+    env.close()
+
+
+def test_a_run_with_stratified_subsets_updates_the_reward_and_the_agent(tmp_path):
+    cfg = tiny_config()
+    cfg.reward.steps_per_episode, cfg.reward.subset_draw, cfg.reward.common_offsets = 16, "stratified", True
+    trainer = Trainer(cfg, tmp_path)
+    assert (trainer.reward.pairs.subset_draw, trainer.reward.pairs.common_offsets) == ("stratified", True)
+    trainer.train()
+    assert trainer.reward_updates > 0 and trainer.agent_updates > 0
+    sample = trainer.reward.pairs.sample_pairs(trainer.storage)
+    assert torch.bincount(sample["episode_id"]).max() <= 16

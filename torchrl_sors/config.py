@@ -173,6 +173,11 @@ class RewardConfig:
     kernel: str = "auto"  # auto | onednn | autograd (how the reward SGD step runs; see PreferenceLoss)
     # each episode's return from K random steps of it, scaled by T/K (None: the paper's whole-episode sums)
     steps_per_episode: int | None = None
+    # how those K steps are drawn: uniform (K distinct random steps) | stratified (K equal strata, one
+    # random step each, weighted by its stratum's length); common_offsets: stratified with the same
+    # in-stratum fraction per stratum for every episode of a pair (or group)
+    subset_draw: str = "uniform"
+    common_offsets: bool = False
     concurrent: bool = False  # reward rounds on a background thread, SAC one round staler (2-core CPUs)
     # reward=rrd: episodes per least-squares batch, steps drawn from each (|I|), net size; one round
     # of agent.updates_per_round steps of rrd_lr before each agent round
@@ -192,6 +197,21 @@ class RewardConfig:
         self.arch = None if self.arch is None else Preset(self.arch)
         _positive(self, "num_members", "update_every", "steps_per_update", "num_pairs", "lr", "kendall_episodes")
         _positive(self, "steps_per_episode")
+        if self.subset_draw not in ("uniform", "stratified"):
+            raise ValueError(f"config: reward.subset_draw={self.subset_draw!r}; expected uniform, stratified.")
+        if not isinstance(self.common_offsets, bool):
+            raise ValueError(f"config: reward.common_offsets={self.common_offsets!r} must be true or false.")
+        if self.subset_draw == "stratified" and self.steps_per_episode is None:
+            raise ValueError(
+                "config: reward.subset_draw=stratified cuts each episode into reward.steps_per_episode=K strata, "
+                "but reward.steps_per_episode=None (whole episodes); set reward.steps_per_episode=K."
+            )
+        if self.common_offsets and self.subset_draw != "stratified":
+            raise ValueError(
+                "config: reward.common_offsets=true shares the in-stratum offsets of reward.subset_draw=stratified, "
+                f"but reward.subset_draw={self.subset_draw}; set reward.subset_draw=stratified or "
+                "reward.common_offsets=false."
+            )
         _positive(self, "weight_decay", allow_zero=True)
         if self.kernel not in KERNELS:
             raise ValueError(f"config: reward.kernel={self.kernel!r}; expected one of {', '.join(KERNELS)}.")

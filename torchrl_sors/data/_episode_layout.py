@@ -202,6 +202,45 @@ def _subset_steps(
     return episode_id, smallest[keep], size
 
 
+def _stratified_steps(
+    length: torch.Tensor, num_strata: int, generator: torch.Generator | None, device, common: int | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """For episodes of ``length`` steps, one uniform step in each of ``S = min(num_strata, T)`` equal
+    strata of each; returns ``(episode_id, step, weight)``: each chosen step's episode (position in
+    ``length``), its step number (time order within each episode) and the length of its stratum.
+
+    Stratum ``i`` of an episode of ``T`` steps is the steps ``floor(i T / S) .. floor((i + 1) T / S) - 1``
+    and its step is ``start_i + floor(u_i * len_i)`` for a uniform ``u_i`` in [0, 1): each step of the
+    stratum is drawn with probability ``1 / len_i`` and weighted by ``len_i``, so the weighted sum of
+    the drawn rewards is an unbiased estimate of the episode's sum, and the weights add up to ``T``
+    exactly. An episode of at most ``num_strata`` steps has strata of one step each: all its steps,
+    weight 1. ``common=k``: the episodes ``g k .. g k + k - 1`` (a pair, ``k = 2``, or a group) share
+    ``u_i`` for each stratum index ``i`` (common random numbers: the episodes' estimates err together).
+    """
+    size = length.clamp(max=num_strata)
+    num = length.numel()
+    if num == 0:
+        return length.new_empty(0), length.new_empty(0), length.new_empty(0, dtype=torch.float32)
+    episode_id = torch.repeat_interleave(torch.arange(num), size)
+    stratum = torch.arange(episode_id.numel()) - (size.cumsum(0) - size)[episode_id]
+    T, S = length[episode_id], size[episode_id]
+    first = stratum * T // S
+    width = (stratum + 1) * T // S - first
+    if common is None:
+        u = torch.rand(episode_id.numel(), generator=generator, device=device, dtype=torch.float64).cpu()
+    else:
+        if num % common:
+            raise ValueError(f"_stratified_steps: {num} episodes are not groups of common={common}.")
+        table = torch.rand(num // common, int(size.max()), generator=generator, device=device, dtype=torch.float64)
+        u = table.cpu()[episode_id // common, stratum]
+    # u * width can round up to width for u just below 1: the clamp keeps the step in its stratum
+    offset = torch.minimum((u * width).long(), width - 1)
+    return episode_id, first + offset, width.float()
+
+
+SUBSET_DRAWS = ("uniform", "stratified")
+
+
 def _check_steps_per_episode(owner: str, steps: int | None, discount: float) -> int | None:
     if steps is None:
         return None
@@ -215,12 +254,49 @@ def _check_steps_per_episode(owner: str, steps: int | None, discount: float) -> 
     return steps
 
 
-def _episode_steps(index, episodes: torch.Tensor, lengths: torch.Tensor, gen) -> tuple:
+def _check_subset_draw(owner: str, steps: int | None, draw: str, common_offsets: bool) -> tuple[str, bool]:
+    """The samplers' ``(subset_draw, common_offsets)``, checked against ``steps_per_episode``."""
+    if draw not in SUBSET_DRAWS:
+        raise ValueError(f"{owner}: subset_draw={draw!r}; expected 'uniform' or 'stratified'.")
+    if not isinstance(common_offsets, bool):
+        raise ValueError(f"{owner}: common_offsets={common_offsets!r} must be True or False.")
+    if draw == "stratified" and steps is None:
+        raise ValueError(
+            f"{owner}: subset_draw='stratified' cuts each episode into steps_per_episode=K strata, but "
+            "steps_per_episode=None (whole episodes); set steps_per_episode=K or leave subset_draw='uniform'."
+        )
+    if common_offsets and draw != "stratified":
+        raise ValueError(
+            f"{owner}: common_offsets=True shares the in-stratum offsets of subset_draw='stratified', "
+            f"but subset_draw={draw!r}; use subset_draw='stratified' or common_offsets=False."
+        )
+    return draw, common_offsets
+
+
+def _subset_repr(index) -> str:
+    """The subset draw's part of a sampler's repr: empty for whole episodes."""
+    if index.steps_per_episode is None:
+        return ""
+    text = f", steps_per_episode={index.steps_per_episode}"
+    if index.subset_draw != "uniform":
+        text += f", subset_draw={index.subset_draw!r}, common_offsets={index.common_offsets}"
+    return text
+
+
+def _episode_steps(index, episodes: torch.Tensor, lengths: torch.Tensor, gen, group: int = 2) -> tuple:
     """``(rows, episode_id, return_scale)`` of the steps of the stored episodes at ``episodes``:
-    all steps (scale ``None``), or ``index.steps_per_episode`` random ones of each, scaled by ``T / |I|``."""
+    all steps (scale ``None``), or ``index.steps_per_episode`` of each: uniform random ones scaled by
+    ``T / |I|``, or with ``index.subset_draw == "stratified"`` one of each stratum weighted by its
+    length (:func:`_stratified_steps`; ``index.common_offsets``: shared within each ``group``
+    consecutive episodes, a pair or a group)."""
     if index.steps_per_episode is None:
         return (*index.episode_steps(episodes), None)
     length = lengths[episodes]
-    episode_id, step, size = _subset_steps(length, index.steps_per_episode, gen, gen.device if gen else "cpu")
+    device = gen.device if gen else "cpu"
+    if getattr(index, "subset_draw", "uniform") == "stratified":
+        common = group if index.common_offsets else None
+        episode_id, step, weight = _stratified_steps(length, index.steps_per_episode, gen, device, common)
+        return index.step_rows(episodes[episode_id], step), episode_id, weight
+    episode_id, step, size = _subset_steps(length, index.steps_per_episode, gen, device)
     rows = index.step_rows(episodes[episode_id], step)
     return rows, episode_id, (length / size)[episode_id].float()

@@ -7,7 +7,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data.replay_buffers import Storage
 
-from torchrl_sors.data._episode_layout import _check_steps_per_episode, _episode_steps
+from torchrl_sors.data._episode_layout import _check_steps_per_episode, _check_subset_draw, _episode_steps, _subset_repr
 from torchrl_sors.data.episode_index import EpisodeIndex
 
 __all__ = ["TrajectoryGroupSampler"]
@@ -48,6 +48,10 @@ class TrajectoryGroupSampler(EpisodeIndex):
             one set shared by all members. Defaults to ``None``.
         steps_per_episode (int, optional): random steps of each episode, with ``"return_scale"``
             per step, as in :class:`~torchrl_sors.TrajectoryPairSampler`. ``None`` (default): whole episodes.
+        subset_draw (str): ``"uniform"`` (default) or ``"stratified"`` (one step per stratum,
+            weighted by its length), as in :class:`~torchrl_sors.TrajectoryPairSampler`.
+        common_offsets (bool): with ``subset_draw="stratified"``, the same in-stratum fractions
+            for all ``group_size`` episodes of a group. Defaults to ``False``.
         discount, generator, traj_key, done_key, reward_key, start_key: as in
             :class:`~torchrl_sors.EpisodeIndex`.
 
@@ -93,12 +97,17 @@ class TrajectoryGroupSampler(EpisodeIndex):
         discount: float = 1.0,
         generator: torch.Generator | None = None,
         steps_per_episode: int | None = None,
+        subset_draw: str = "uniform",
+        common_offsets: bool = False,
         traj_key: NestedKey = ("collector", "traj_ids"),
         done_key: NestedKey = ("next", "done"),
         reward_key: NestedKey = ("next", "reward"),
         start_key: NestedKey | None = "step_count",
     ):
         self.steps_per_episode = _check_steps_per_episode(type(self).__name__, steps_per_episode, discount)
+        self.subset_draw, self.common_offsets = _check_subset_draw(
+            type(self).__name__, steps_per_episode, subset_draw, common_offsets
+        )
         self.num_groups = _positive_int("num_groups", num_groups)
         self.group_size = _positive_int("group_size", group_size, 2)
         self.num_members = None if num_members is None else _positive_int("num_members", num_members)
@@ -145,7 +154,7 @@ class TrajectoryGroupSampler(EpisodeIndex):
                     f"need at least {k}. Check `sampler.ready` before sampling."
                 )
             episodes = self._draw_distinct(n, self.num_groups * (self.num_members or 1)).reshape(-1)
-            index, episode_id, scale = _episode_steps(self, episodes, stored.lengths, self._draw_generator())
+            index, episode_id, scale = _episode_steps(self, episodes, stored.lengths, self._draw_generator(), k)
         info = {"episode_id": episode_id, "episode_return": stored.returns[episodes][episode_id].float()}
         if scale is not None:
             info["return_scale"] = scale
@@ -160,5 +169,5 @@ class TrajectoryGroupSampler(EpisodeIndex):
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(num_groups={self.num_groups}, group_size={self.group_size}, "
-            f"num_members={self.num_members}, episodes={self.num_episodes}, open={len(self._open)})"
+            f"num_members={self.num_members}{_subset_repr(self)}, episodes={self.num_episodes}, open={len(self._open)})"
         )

@@ -8,7 +8,7 @@ from tensordict.utils import NestedKey
 from torchrl.data.replay_buffers import Storage
 
 from torchrl_sors.data import episode_index as episode_index
-from torchrl_sors.data._episode_layout import _check_steps_per_episode, _episode_steps
+from torchrl_sors.data._episode_layout import _check_steps_per_episode, _check_subset_draw, _episode_steps, _subset_repr
 from torchrl_sors.data.episode_index import EpisodeIndex
 
 __all__ = ["TrajectoryPairSampler"]
@@ -70,6 +70,14 @@ class TrajectoryPairSampler(EpisodeIndex):
     Ren et al., ICLR 2022; T-REX trains on snippets). A pair sample then has at most ``2 K`` steps
     per pair instead of two whole episodes.
 
+    With ``subset_draw="stratified"`` (and ``steps_per_episode=K``) each episode of ``T > K`` steps
+    is cut into ``K`` equal strata (boundaries ``floor(i T / K)``), one uniform step is drawn in each,
+    and ``"return_scale"`` is that step's stratum length: the weights add up to ``T`` and the
+    weighted sum is again unbiased, with less variance than ``K`` uniform steps when the reward
+    changes smoothly along the episode; an episode of at most ``K`` steps gives all its steps,
+    weight 1. ``common_offsets=True`` draws one uniform ``u_i`` per stratum index for both
+    episodes of a pair (step ``start_i + floor(u_i len_i)`` of each), so their estimates err together.
+
     Keyword Args:
         num_pairs (int): pairs per sample (per member). Defaults to 10, the paper's.
         num_members (int, optional): draw one independent set of pairs per ensemble member (the
@@ -82,6 +90,11 @@ class TrajectoryPairSampler(EpisodeIndex):
             torch's global one. Kept in :meth:`state_dict`. Defaults to ``None``.
         steps_per_episode (int, optional): draw this many random steps of each episode (see
             above); needs ``discount=1``. ``None`` (default): whole episodes, the paper's.
+        subset_draw (str): how those steps are drawn: ``"uniform"`` (default: ``K`` distinct
+            uniform steps, scale ``T / K``) or ``"stratified"`` (one step per stratum, weighted by
+            its length); ``"stratified"`` needs ``steps_per_episode``.
+        common_offsets (bool): with ``subset_draw="stratified"``, the same in-stratum fractions
+            for both episodes of a pair. Defaults to ``False``.
         traj_key / done_key / reward_key (NestedKey): stored entries of the trajectory id, the
             episode end and the sparse (delayed) reward.
         start_key (NestedKey, optional): stored entry that marks an episode's first step (see
@@ -130,12 +143,17 @@ class TrajectoryPairSampler(EpisodeIndex):
         discount: float = 1.0,
         generator: torch.Generator | None = None,
         steps_per_episode: int | None = None,
+        subset_draw: str = "uniform",
+        common_offsets: bool = False,
         traj_key: NestedKey = ("collector", "traj_ids"),
         done_key: NestedKey = ("next", "done"),
         reward_key: NestedKey = ("next", "reward"),
         start_key: NestedKey | None = "step_count",
     ):
         self.steps_per_episode = _check_steps_per_episode(type(self).__name__, steps_per_episode, discount)
+        self.subset_draw, self.common_offsets = _check_subset_draw(
+            type(self).__name__, steps_per_episode, subset_draw, common_offsets
+        )
         if isinstance(num_pairs, bool) or not isinstance(num_pairs, int) or num_pairs < 1:
             raise ValueError(f"TrajectoryPairSampler: num_pairs={num_pairs!r} must be a positive integer.")
         if num_members is not None and (
@@ -201,8 +219,7 @@ class TrajectoryPairSampler(EpisodeIndex):
         return self.draw(storage, self.num_pairs, keys=keys)
 
     def __repr__(self) -> str:
-        subset = "" if self.steps_per_episode is None else f", steps_per_episode={self.steps_per_episode}"
         return (
-            f"{type(self).__name__}(num_pairs={self.num_pairs}, num_members={self.num_members}{subset}, "
+            f"{type(self).__name__}(num_pairs={self.num_pairs}, num_members={self.num_members}{_subset_repr(self)}, "
             f"episodes={self.num_episodes}, open={len(self._open)})"
         )

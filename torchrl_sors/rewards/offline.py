@@ -33,6 +33,8 @@ __all__ = ["EpisodeDataset", "SETTINGS", "quality", "train_offline"]
 #: The learners compared: ``RewardConfig`` fields (``source="rrd"``: RRD's decomposition) and
 #: ``observation_only`` (a state-only r(s)). Groups of 4 take 5 groups per member: the same 20
 #: episodes per SGD step as 10 pairs. ``kK``: each return from K random steps (reward.steps_per_episode).
+#: ``sK``: from one random step in each of K strata (reward.subset_draw=stratified); ``sKc``: with the
+#: same in-stratum offsets for both episodes of a pair (reward.common_offsets).
 SETTINGS: dict[str, dict] = {
     "fp32": {},
     "bf16": {"precision": "bf16"},
@@ -41,6 +43,8 @@ SETTINGS: dict[str, dict] = {
     "paper_net": {"arch": "paper"},
     "state_only": {"observation_only": True},
     **{f"k{k}": {"steps_per_episode": k} for k in (25, 50, 100, 200)},
+    **{f"s{k}": {"steps_per_episode": k, "subset_draw": "stratified"} for k in (50, 100, 200)},
+    **{f"s{k}c": {"steps_per_episode": k, "subset_draw": "stratified", "common_offsets": True} for k in (50, 100, 200)},
 }
 
 
