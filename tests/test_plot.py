@@ -268,6 +268,14 @@ def test_runs_with_step_subsets_are_a_line_of_their_own(tmp_path):
     with (tmp_path / "k100" / "config.yaml").open("a") as f:
         f.write("reward:\n  steps_per_episode: 100\n")
     assert sorted(r.method for r in load_runs([tmp_path])) == ["sors", "sors_k100"]
+    for name, draw in (
+        ("s100", "subset_draw: stratified\n"),
+        ("s100c", "subset_draw: stratified\n  common_offsets: true\n"),
+    ):
+        write_run(tmp_path / name, "halfcheetah", "sors", 0, [(1000, 3.0)])
+        with (tmp_path / name / "config.yaml").open("a") as f:
+            f.write("reward:\n  steps_per_episode: 100\n  " + draw)
+    assert sorted(r.method for r in load_runs([tmp_path])) == ["sors", "sors_k100", "sors_s100", "sors_s100c"]
 
 
 def test_every_line_of_a_figure_gets_its_own_colour(tmp_path):

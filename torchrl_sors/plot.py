@@ -181,8 +181,10 @@ def load_runs(paths) -> list[Run]:
             raise ValueError(f"{d / 'config.yaml'} lacks one of env.name, seed: {meta}")
         meta["method"] = run_label(cfg)  # the shorthand (sors, sac, sac_dense) or SOURCE_AGENT
         subset = OmegaConf.select(cfg, "reward.steps_per_episode", default=None)
-        if subset is not None:  # returns from K random steps: a line of its own (sors_k100)
-            meta["method"] += f"_k{subset}"
+        if subset is not None:  # returns from K steps: a line of its own (sors_k100; stratified sors_s100, +c)
+            stratified = OmegaConf.select(cfg, "reward.subset_draw", default="uniform") == "stratified"
+            common = "c" if OmegaConf.select(cfg, "reward.common_offsets", default=False) else ""
+            meta["method"] += f"_s{subset}{common}" if stratified else f"_k{subset}"
         steps, returns = _read_csv(d / CSV)
         if len(steps) == 0:
             warnings.warn(f"skipping {d}: no evaluations in {CSV} yet", stacklevel=2)
