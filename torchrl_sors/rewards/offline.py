@@ -34,7 +34,8 @@ __all__ = ["EpisodeDataset", "SETTINGS", "quality", "train_offline"]
 #: ``observation_only`` (a state-only r(s)). Groups of 4 take 5 groups per member: the same 20
 #: episodes per SGD step as 10 pairs. ``kK``: each return from K random steps (reward.steps_per_episode).
 #: ``sK``: from one random step in each of K strata (reward.subset_draw=stratified); ``sKc``: with the
-#: same in-stratum offsets for both episodes of a pair (reward.common_offsets).
+#: same in-stratum offsets for both episodes of a pair (reward.common_offsets). ``k100p20``: uniform K=100
+#: with 20 pairs per member (twice the episodes per SGD step, at about the cost of whole episodes' tenth).
 SETTINGS: dict[str, dict] = {
     "fp32": {},
     "bf16": {"precision": "bf16"},
@@ -45,6 +46,7 @@ SETTINGS: dict[str, dict] = {
     **{f"k{k}": {"steps_per_episode": k} for k in (25, 50, 100, 200)},
     **{f"s{k}": {"steps_per_episode": k, "subset_draw": "stratified"} for k in (50, 100, 200)},
     **{f"s{k}c": {"steps_per_episode": k, "subset_draw": "stratified", "common_offsets": True} for k in (50, 100, 200)},
+    "k100p20": {"steps_per_episode": 100, "num_pairs": 20},  # uniform K=100, 20 pairs per member
 }
 
 
