@@ -35,7 +35,7 @@ __all__ = ["EpisodeDataset", "SETTINGS", "quality", "train_offline"]
 #: episodes per SGD step as 10 pairs. ``kK``: each return from K random steps (reward.steps_per_episode).
 #: ``sK``: from one random step in each of K strata (reward.subset_draw=stratified); ``sKc``: with the
 #: same in-stratum offsets for both episodes of a pair (reward.common_offsets). ``k100p20``: uniform K=100
-#: with 20 pairs per member (twice the episodes per SGD step, at about the cost of whole episodes' tenth).
+#: with 20 pairs per member (twice the episodes per SGD step).
 SETTINGS: dict[str, dict] = {
     "fp32": {},
     "bf16": {"precision": "bf16"},
