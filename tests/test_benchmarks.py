@@ -137,3 +137,37 @@ def test_untrained_zero_action_returns_are_rolled_out_on_the_trainers_own_eval_e
     ]  # fmt: skip
     for row, (ret, length) in zip(rows, expected):
         assert abs(float(row["return"]) - ret) < 1e-3 and int(row["length"]) == length
+
+
+def test_ant_survival_splits_the_committed_returns_rebuilds_the_terms_and_probes_standing(tmp_path):
+    import csv
+
+    import torch
+
+    sys.path.insert(0, str(BENCH))
+    try:
+        import ant_survival
+    finally:
+        sys.path.remove(str(BENCH))
+    # the committed SORS seed-0 run at 200k: return 1324.8 in episodes of 840.4 steps
+    out = tmp_path / "split.csv"
+    table = run("ant_survival.py", "split", "--csv", str(out))
+    assert "| sors | 200k | 0 / 1 / 2 | 1325 / 849 / 718 | 840 / 578 / 448 |" in table
+    row = next(r for r in csv.DictReader(out.open()) if (r["method"], r["seed"], r["step"]) == ("sors", "0", "200000"))
+    assert (row["true_return"], row["episode_length"], row["rest"]) == ("1324.8", "840.4", "484.4")
+    # the terms rebuilt from stored (float16) steps match the info dict's
+    data, info = ant_survival._gym_episodes(4, 0, "random")
+    rebuilt = ant_survival.reward_terms(data, 1000)
+    inner = torch.ones(len(info), dtype=torch.bool)
+    inner[data.lengths.cumsum(0) - 1] = False
+    for i, name in enumerate(("forward", "survive", "ctrl", "contact")):
+        assert (rebuilt[name] - info[:, i])[inner].abs().max() < 2e-3, name
+    # the learned-reward probe runs end to end on a few random episodes
+    data.delayed_reward = data.dense_reward.clone()  # the same returns, all the sampler reads
+    data.save(tmp_path / "tiny.npz")
+    args = ["reward", str(tmp_path / "tiny.npz"), "--seeds", "0", "--rounds", "1", "--steps-per-round", "2",
+            "--max-episode-steps", "20", "--standing-seeds", "0", "--top", "1", "--actions", "8",
+            "--ascent-steps", "2", "--csv", str(tmp_path / "learned.csv")]  # fmt: skip
+    assert "lengths [20]" in run("ant_survival.py", *args)
+    (row,) = csv.DictReader((tmp_path / "learned.csv").open())
+    assert row["seed"] == "0" and 0 <= float(row["standing_percentile"]) <= 100 and row["probe_states"] == "2"
