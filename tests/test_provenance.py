@@ -27,7 +27,7 @@ from torchrl_sors.trainer.provenance import (
 ROOT = Path(__file__).resolve().parents[1]
 START_KEYS = {
     "event", "time", "resumed_from_step", "commit", "dirty", "package_version", "versions", "cpu", "gpu", "impl",
-    "argv", "pid", "host",
+    "argv", "overrides", "pid", "host",
 }  # fmt: skip
 
 
@@ -51,6 +51,10 @@ def test_record_start_writes_every_field(tmp_path, cfg):
     record = record_start(tmp_path, cfg, argv=argv, resumed_from=None, collection="lean")
     assert set(record) == START_KEYS and read_provenance(tmp_path) == [record]
     assert record["event"] == "start" and record["resumed_from_step"] is None and record["argv"] == argv
+    assert record["overrides"] is None  # a multirun job's own overrides, where the trainer passes them
+    again = record_start(tmp_path, cfg, argv=argv, resumed_from=500, collection="lean", overrides=["seed=1"])
+    assert again["overrides"] == ["seed=1"] and again["resumed_from_step"] == 500
+    assert read_provenance(tmp_path) == [record, again]
     when = datetime.datetime.fromisoformat(record["time"])
     assert when.utcoffset() == datetime.timedelta(0)
     assert abs((datetime.datetime.now(datetime.timezone.utc) - when).total_seconds()) < 60
