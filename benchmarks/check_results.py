@@ -104,7 +104,11 @@ def run_command(command: str, tmp: Path) -> tuple[str, dict[str, Path]]:
     try:
         os.chdir(ROOT)
         with contextlib.redirect_stdout(out), _quiet_warnings():
-            target()
+            try:
+                target()
+            except SystemExit as exit:  # a script's sys.exit(main()), an argparse error
+                if exit.code not in (None, 0):
+                    raise ValueError(f"`{command}` exited with {exit.code}") from None
     finally:
         sys.argv = old_argv
         os.chdir(old_cwd)
@@ -241,7 +245,10 @@ def check_generated(path: Path, text: str, write: bool, tmp: Path) -> tuple[str,
     diffs = []
     first = GENERATED.match(text)
     if first:  # the whole file
-        out, written = run_command(first.group(1), tmp)
+        try:
+            out, written = run_command(first.group(1), tmp)
+        except ValueError as err:
+            return text, [Difference(path, 1, str(err))]
         made = written.get("--table") or written.get("--out")
         fresh = made.read_text() if made is not None and made.suffix == ".md" else out
         fresh = first.group(0) + (GENERATED.sub("", fresh, count=1) if GENERATED.match(fresh) else fresh)
@@ -254,7 +261,11 @@ def check_generated(path: Path, text: str, write: bool, tmp: Path) -> tuple[str,
         if end < 0:
             diffs.append(Difference(path, text.count("\n", 0, m.start()) + 1, "generated block without its end"))
             break
-        out, _ = run_command(m.group(1), tmp)
+        try:
+            out, _ = run_command(m.group(1), tmp)
+        except ValueError as err:
+            diffs.append(Difference(path, text.count("\n", 0, m.start()) + 1, str(err)))
+            out = text[m.end() : end]
         fresh = out.strip("\n") + "\n"
         if text[m.end() : end] != fresh:
             line = text.count("\n", 0, m.start()) + 1

@@ -67,3 +67,12 @@ def test_a_stale_generated_block_is_found_and_regenerated(page, tmp_path):
 def test_the_checker_refuses_commands_it_does_not_run(tmp_path):
     with pytest.raises(ValueError, match="unsupported command"):
         check_results.run_command("rm -rf /", tmp_path)
+
+
+def test_a_command_that_exits_is_a_difference_and_the_check_goes_on(page):
+    command = "python -m torchrl_sors.plot benchmarks/results/ant_200k/runs --steps 12345"  # no eval at 12345
+    bad = f"<!-- generated: {command} -->\nx\n<!-- end generated -->\n"
+    good = "964<!--q mean benchmarks/results/ant_200k/runs/ant_sors_seed* 200000-->\n"
+    found = check_results.check([page(bad, "bad.md"), page(good.replace("964", "1"), "good.md")])
+    assert [d.path.name for d in found] == ["bad.md", "good.md"]
+    assert "exited with 2" in found[0].what

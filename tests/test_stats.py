@@ -283,3 +283,14 @@ def test_issue35_item9_without_rliable_python_m_stats_ends_without_a_traceback(r
     out = subprocess.run(args, capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
     assert MISSING in out.stderr
+
+
+def test_the_untrained_row_and_every_line_not_above_it_are_named():
+    """Issue 36 item 3: a line whose mean is not above the step-0 policy has not learned, and says so."""
+    scores = {"ant": {"sors": np.array([1325.0, 849.0, 718.0]), "sac": np.array([-5.0, 59.0, 68.0])}}
+    scores["ant"]["sac_dense"] = np.array([2723.0, 2272.0, 2588.0])
+    text = aggregate_table(scores, reps=50, untrained={"ant": np.array([982.0, 990.0, 981.0])})
+    assert "| ant | untrained (step 0) | 3 | 984.3 ± 4.0 | - |" in text
+    assert "Not above the untrained policy (mean at the step against step 0): ant SORS (964.0 against 984.3); " in text
+    assert "SAC (dense reward) (" not in text.split("Not above")[1].split("\n")[0]
+    assert "Not above" not in aggregate_table(scores, reps=50)  # without step-0 scores, no such claim

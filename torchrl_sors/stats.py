@@ -113,14 +113,30 @@ def _p_cell(p: float, interval, wins: int, ties: int, total: int, mark: str) -> 
     return f"{_num(p)} {_interval(*interval)}{' ' * bool(mark)}{mark}: {wins} of {total} seed pairs favour SORS{tie}"
 
 
-def aggregate_table(scores: dict[str, dict[str, np.ndarray]], *, seeds=None, reps: int = 2000, seed: int = 0) -> str:
+def untrained_scores(runs) -> dict[str, np.ndarray]:
+    """``{env: step-0 evaluations}``: the untrained policy of each seed (the same for the paper's three
+    lines of a seed), read from the SORS runs, in seed order."""
+    out = {}
+    for (env, method), group in _groups(runs).items():
+        if method == "sors":
+            values = _values_at(sorted(group, key=lambda r: r.seed), 0)
+            if values is not None:
+                out[env] = values
+    return out
+
+
+def aggregate_table(
+    scores: dict[str, dict[str, np.ndarray]], *, seeds=None, reps: int = 2000, seed: int = 0, untrained=None
+) -> str:
     """Markdown: per-task mean +- std and IQM; the anchors; normalised aggregates; P(SORS > SAC-delayed).
 
     ``scores[env][method]`` in seed order; ``seeds`` the same shape with each score's seed (default:
     its position). ``reps`` bootstrap replications per interval (rliable's papers use 2000 for the
     probability of improvement); with 3 seeds a task's IQM is its mean (a quarter of 3 runs trims
-    none). The rules are the module's docstring.
+    none). ``untrained`` (``{env: step-0 scores}``, :func:`untrained_scores`) adds each task's
+    untrained row and names every line whose mean is not above it. The rules are the module's docstring.
     """
+    untrained = untrained or {}
     import warnings
 
     from rliable import library as rly
@@ -154,7 +170,16 @@ def aggregate_table(scores: dict[str, dict[str, np.ndarray]], *, seeds=None, rep
         return MARK if min(len(scores[env][m]) for m in methods) <= FEW else ""
 
     lines = ["| env | method | n (seeds) | mean ± std | IQM [95 % CI] |", "|---|---|---|---|---|"]
+    below = []
     for env in sorted(scores):
+        if env in untrained:
+            u = untrained[env]
+            lines.append(f"| {env} | untrained (step 0) | {len(u)} | {_num(u.mean(), 1)} ± {u.std():.1f} | - |")
+            below += [
+                f"{env} {LABELS[m]} ({_num(scores[env][m].mean(), 1)} against {_num(u.mean(), 1)})"
+                for m in METHODS
+                if m in scores[env] and scores[env][m].mean() <= u.mean()
+            ]
         for method in METHODS:
             if method not in scores[env]:
                 continue
@@ -166,6 +191,8 @@ def aggregate_table(scores: dict[str, dict[str, np.ndarray]], *, seeds=None, rep
             lines.append("| " + " | ".join(cells) + " |")
     if any(few(env, m) for env in scores for m in scores[env]):
         lines += ["", FOOTNOTE]
+    if below:
+        lines += ["", f"Not above the untrained policy (mean at the step against step 0): {'; '.join(below)}."]
     envs = sorted(env for env in scores if all(m in scores[env] for m in METHODS))
     if not envs:
         return "\n".join(lines) + "\n\nNo env has all of SORS, SAC (delayed) and SAC (dense): nothing to normalise.\n"
@@ -285,7 +312,7 @@ def main(argv=None) -> None:
         parser.error(f"no SORS or SAC runs with an evaluation at or before --at under: {', '.join(args.paths)}")
     steps = ", ".join(f"{env} {args.at[env]}" for env in sorted(scores))
     text = f"Scores: each run's last evaluation of the true return at or before step {steps}.\n\n"
-    text += aggregate_table(scores, seeds=seeds, reps=args.reps)
+    text += aggregate_table(scores, seeds=seeds, reps=args.reps, untrained=untrained_scores(runs))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(generated_header("torchrl_sors.stats", argv) + text)
