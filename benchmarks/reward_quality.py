@@ -116,31 +116,71 @@ def run(args) -> None:
                     )
 
 
+def _held_out(csv_path: Path, data: str, fraction: float = 0.3) -> int | None:
+    """Held-out episodes of a data set (``data/<name>.npz`` beside the CSV), split as ``run`` splits it."""
+    path = csv_path.parent / "data" / f"{data}.npz"
+    if not path.is_file():
+        return None
+    return EpisodeDataset.load(path).split(fraction, seed=0)[1].num_episodes
+
+
 def table(args) -> None:
+    """Per data set: mean +- std over seeds, which metrics leave fp32's [min, max], and the issue-37
+    rule (each of tau, step r and within-episode r at least fp32's mean minus one fp32 std); then
+    the settings that pass it on every data set, with their ms per SGD step against fp32's."""
     rows = defaultdict(lambda: defaultdict(list))  # data -> setting -> rows
+    where = {}
     for path in args.csv:
         with path.open() as f:
             for r in csv.DictReader(f):
                 rows[r["data"]][r["setting"]].append({k: float(r[k]) for k in [*METRICS, "ms_per_step"]})
+                where[r["data"]] = path
+    passes = defaultdict(dict)  # setting -> data -> passes the rule
+    speed = {}  # setting -> ms / fp32's ms, on the HalfCheetah data
     for data, by_setting in rows.items():
         base = by_setting.get("fp32", [])
         lo = {m: min(r[m] for r in base) for m in METRICS} if base else {}
         hi = {m: max(r[m] for r in base) for m in METRICS} if base else {}
-        print(f"\n**{data}** (held-out episodes; mean +- std over seeds, ddof=0)\n")
+        floor = {m: _mean_std([r[m] for r in base])[0] - _mean_std([r[m] for r in base])[1] for m in METRICS[:3]}
+        n = _held_out(where[data], data)
+        pair = f"; one discordant pair moves tau by {4 / (n * (n - 1)):.4f}" if n and n > 1 else ""
+        held = f"{n} held-out episodes{pair}" if n else "held-out episodes"
+        print(f"\n**{data}** ({held}; mean +- std over seeds, ddof=0)\n")
         header = ["setting", "seeds", "Kendall tau", "step r", "within-episode r", "scale", "ms / SGD step"]
-        print("| " + " | ".join([*header, "outside fp32's range"]) + " |")
-        print("|---|---|---|---|---|---|---|---|")
+        print("| " + " | ".join([*header, "outside fp32's range", "rule"]) + " |")
+        print("|---|---|---|---|---|---|---|---|---|")
         for setting in [s for s in SETTINGS if s in by_setting]:
             group = by_setting[setting]
             cells = []
             for m in [*METRICS, "ms_per_step"]:
-                v = torch.tensor([r[m] for r in group], dtype=torch.float64)
-                cells.append(
-                    f"{v.mean():.3f} +- {v.std(unbiased=False):.3f}" if m != "ms_per_step" else f"{v.mean():.0f}"
-                )
+                mean, std = _mean_std([r[m] for r in group])
+                cells.append(f"{mean:.3f} +- {std:.3f}" if m != "ms_per_step" else f"{mean:.0f}")
             outside = [m for m in METRICS if lo and not lo[m] <= sum(r[m] for r in group) / len(group) <= hi[m]]
+            below = [m for m in METRICS[:3] if base and _mean_std([r[m] for r in group])[0] < floor[m]]
+            if base and setting != "fp32":
+                passes[setting][data] = not below
+                if data.startswith("halfcheetah"):
+                    speed[setting] = (
+                        _mean_std([r["ms_per_step"] for r in group])[0] / _mean_std([r["ms_per_step"] for r in base])[0]
+                    )
             flag = "(the reference)" if setting == "fp32" else (", ".join(outside) or "none")
-            print(f"| {setting} | {len(group)} | " + " | ".join(cells) + f" | {flag} |")
+            rule = "-" if setting == "fp32" or not base else ("passes" if not below else "below: " + ", ".join(below))
+            print(f"| {setting} | {len(group)} | " + " | ".join(cells) + f" | {flag} | {rule} |")
+    datasets = sorted(rows)
+    print(f"\n**The rule over {', '.join(datasets)}** (and ms per SGD step on HalfCheetah at most 1/3 of fp32's)\n")
+    print("| setting | passes on | ms / fp32's ms (HalfCheetah) | verdict |")
+    print("|---|---|---|---|")
+    for setting in [s for s in SETTINGS if s in passes]:
+        ok = [d for d in datasets if passes[setting].get(d)]
+        ratio = speed.get(setting)
+        wins = len(ok) == len(datasets) and ratio is not None and ratio <= 1 / 3
+        ratio_text = f"{ratio:.3f}" if ratio is not None else "not measured"
+        print(f"| {setting} | {len(ok)} of {len(datasets)} | {ratio_text} | {'wins' if wins else 'does not win'} |")
+
+
+def _mean_std(values) -> tuple[float, float]:
+    v = torch.tensor(values, dtype=torch.float64)
+    return float(v.mean()), float(v.std(unbiased=False))
 
 
 def main(argv=None) -> None:
