@@ -14,8 +14,17 @@ import check_results  # noqa: E402
 ANT = "benchmarks/results/ant_200k/runs"
 
 
-def test_every_committed_table_and_quoted_number_matches_the_csvs():
-    diffs = check_results.check()
+CHECKED = [f for f in check_results.markdown_files() if "<!-- generated:" in f.read_text() or "<!--q " in f.read_text()]
+
+
+def test_the_pages_that_quote_data_are_all_checked():
+    names = {str(f.relative_to(ROOT)) for f in CHECKED}
+    assert {"README.md", "benchmarks/results/stats.md", "benchmarks/results/ant_200k/README.md"} <= names
+
+
+@pytest.mark.parametrize("path", CHECKED, ids=[str(f.relative_to(ROOT)) for f in CHECKED])
+def test_every_committed_table_and_quoted_number_matches_the_csvs(path):
+    diffs = check_results.check([path])  # one page per test: pytest-xdist spreads them over the cores
     assert not diffs, "\n".join(map(str, diffs)) + "\nrun `make check-results` (or its --write) and review the diff"
 
 
