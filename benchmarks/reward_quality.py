@@ -8,8 +8,9 @@ Usage::
     # (one CSV per dataset: runs on two cores write two files)
     python benchmarks/reward_quality.py run DATA.npz [DATA.npz ...] --settings fp32,bf16,k100 --seeds 0,1,2,3,4 \\
         --rounds 3 --csv benchmarks/results/reward_quality/hopper_50k.csv
-    # markdown tables: mean +- std over seeds (ddof=0), and which metrics leave the fp32 seeds' range
-    python benchmarks/reward_quality.py table benchmarks/results/reward_quality/*.csv
+    # markdown tables: mean +- std over seeds (ddof=0), which metrics leave the fp32 seeds' range, the
+    # rule per setting; --rule adds the verdict over the data sets given
+    python benchmarks/reward_quality.py table benchmarks/results/reward_quality/*.csv [--rule]
 
 Each setting (``torchrl_sors.rewards.offline.SETTINGS``) is trained with the trainer's own reward
 source, sampler and schedule (``--rounds`` rounds of 100 SGD steps on fresh pairs), then scored on
@@ -126,8 +127,9 @@ def _held_out(csv_path: Path, data: str, fraction: float = 0.3) -> int | None:
 
 def table(args) -> None:
     """Per data set: mean +- std over seeds, which metrics leave fp32's [min, max], and the issue-37
-    rule (each of tau, step r and within-episode r at least fp32's mean minus one fp32 std); then
-    the settings that pass it on every data set, with their ms per SGD step against fp32's."""
+    rule (each of tau, step r and within-episode r at least fp32's mean minus one fp32 std); with
+    ``--rule``, the settings that pass it on every data set, with their ms per SGD step on the
+    HalfCheetah data set against fp32's (at most a third to win)."""
     rows = defaultdict(lambda: defaultdict(list))  # data -> setting -> rows
     where = {}
     for path in args.csv:
@@ -166,6 +168,8 @@ def table(args) -> None:
             flag = "(the reference)" if setting == "fp32" else (", ".join(outside) or "none")
             rule = "-" if setting == "fp32" or not base else ("passes" if not below else "below: " + ", ".join(below))
             print(f"| {setting} | {len(group)} | " + " | ".join(cells) + f" | {flag} | {rule} |")
+    if not args.rule:
+        return
     datasets = sorted(rows)
     print(f"\n**The rule over {', '.join(datasets)}** (and ms per SGD step on HalfCheetah at most 1/3 of fp32's)\n")
     print("| setting | passes on | ms / fp32's ms (HalfCheetah) | verdict |")
@@ -200,6 +204,7 @@ def main(argv=None) -> None:
     p.add_argument("--csv", type=Path, required=True)
     p = sub.add_parser("table", help="markdown tables of results CSVs")
     p.add_argument("csv", type=Path, nargs="+")
+    p.add_argument("--rule", action="store_true", help="also the verdict of issue 37's rule over these data sets")
     args = parser.parse_args(argv)
     {"dataset": dataset, "run": run, "table": table}[args.command](args)
 

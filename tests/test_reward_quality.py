@@ -121,3 +121,12 @@ def test_the_command_line_builds_a_dataset_runs_resumably_and_tabulates(tmp_path
     assert [(r["setting"], r["seed"]) for r in rows] == [("fp32", "0"), ("fp32", "1"), ("k25", "0"), ("k25", "1")]
     table = bench("table", str(results))
     assert "| fp32 | 2 |" in table and "| k25 | 2 |" in table and "(the reference)" in table
+    assert "The rule over" not in table
+    # issue 37's rule: each metric against fp32's mean - 1 std, then the verdict (no HalfCheetah data: no speed)
+    k25 = [r for r in rows if r["setting"] == "k25"]
+    fp32 = torch.tensor([float(r["tau"]) for r in rows if r["setting"] == "fp32"], dtype=torch.float64)
+    below_tau = sum(float(r["tau"]) for r in k25) / 2 < float(fp32.mean() - fp32.std(unbiased=False))
+    assert ("below: tau" in table.split("| k25 |")[1].split("\n")[0]) == below_tau
+    ruled = bench("table", str(results), "--rule")
+    assert "**The rule over" in ruled and "| k25 | " in ruled.split("The rule over")[1]
+    assert "not measured | does not win |" in ruled  # the speed half of the rule needs HalfCheetah
