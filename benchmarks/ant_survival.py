@@ -46,6 +46,15 @@ def _scalars(path: Path) -> dict[int, float]:
         return {int(float(step)): float(value) for step, value in csv.reader(f)}
 
 
+def _write_csv(path: Path, rows: list[dict], fmt: str) -> None:
+    """``rows`` (dicts with the same keys) as a CSV at ``path``, floats written with ``fmt``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, list(rows[0]), lineterminator="\n")
+        writer.writeheader()
+        writer.writerows({k: format(v, fmt) if isinstance(v, float) else v for k, v in r.items()} for r in rows)
+
+
 def split_rows(runs: Path) -> list[dict]:
     """Per run and eval step: true return, mean episode length (= survival, to within 1 step per
     episode that fell: its last, unhealthy step earns no bonus) and the rest (return - length)."""
@@ -68,11 +77,7 @@ def split(args) -> None:
     if not rows:
         raise SystemExit(f"split: no ant_{{{','.join(METHODS)}}}_seed* runs in {args.runs}")
     if args.csv:
-        args.csv.parent.mkdir(parents=True, exist_ok=True)
-        with args.csv.open("w", newline="") as f:
-            writer = csv.DictWriter(f, list(rows[0]), lineterminator="\n")
-            writer.writeheader()
-            writer.writerows({k: f"{v:.1f}" if isinstance(v, float) else v for k, v in r.items()} for r in rows)
+        _write_csv(args.csv, rows, ".1f")
     steps = [int(s) for s in args.steps.split(",")]
     print("| method | step | seeds | return (per seed) | survival = length | rest = return - length | return mean |"
           " survival mean | rest mean |")  # fmt: skip
@@ -166,11 +171,7 @@ def terms(args) -> None:
             rows.append(row)
             print(" ".join(f"{k}={v:.2e}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
     if args.csv:
-        args.csv.parent.mkdir(parents=True, exist_ok=True)
-        with args.csv.open("w", newline="") as f:
-            writer = csv.DictWriter(f, list(rows[0]), lineterminator="\n")
-            writer.writeheader()
-            writer.writerows({k: f"{v:.3g}" if isinstance(v, float) else v for k, v in r.items()} for r in rows)
+        _write_csv(args.csv, rows, ".3g")
 
 
 # ---------------------------------------------------------------- 3. the learned reward
@@ -305,11 +306,7 @@ def reward(args) -> None:
         rows.append(row)
         print(" ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()), flush=True)
     if args.csv:
-        args.csv.parent.mkdir(parents=True, exist_ok=True)
-        with args.csv.open("w", newline="") as f:
-            writer = csv.DictWriter(f, list(rows[0]), lineterminator="\n")
-            writer.writeheader()
-            writer.writerows({k: f"{v:.4f}" if isinstance(v, float) else v for k, v in r.items()} for r in rows)
+        _write_csv(args.csv, rows, ".4f")
 
 
 def main(argv=None) -> None:

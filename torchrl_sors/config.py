@@ -7,16 +7,16 @@ Hydra/OmegaConf check types when the config is composed (``algo=ppo`` is refused
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from enum import Enum
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+from torchrl_sors.config_checks import check_device_name, check_finite, check_positive
+
 __all__ = ["Algo", "Agent", "AgentConfig", "RewardSource", "TD3Config", "run_label", "Preset", "EnvConfig"]
-__all__ += ["SACConfig"]
-__all__ += ["RewardConfig", "LoggerConfig", "TrainConfig", "apply_preset"]
+__all__ += ["SACConfig", "RewardConfig", "LoggerConfig", "TrainConfig", "apply_preset"]
 
 
 class Algo(str, Enum):
@@ -56,24 +56,6 @@ class Preset(str, Enum):
     paper = "paper"  # the paper's text
 
 
-def _finite(obj) -> None:
-    """Refuses a NaN or infinite float setting (``sac.actor_lr=nan``) before it reaches an optimiser."""
-    for name, value in vars(obj).items():
-        values = value if isinstance(value, (list, tuple)) else [value]
-        if any(isinstance(v, float) and not math.isfinite(v) for v in values):
-            raise ValueError(f"config: {type(obj).__name__}.{name}={value!r} is invalid; it must be a finite number.")
-
-
-def _positive(obj, *names: str, allow_zero: bool = False) -> None:
-    for name in names:
-        value = getattr(obj, name)
-        if value is None:
-            continue
-        if value < 0 or (value == 0 and not allow_zero):
-            bound = ">= 0" if allow_zero else "> 0"
-            raise ValueError(f"config: {type(obj).__name__}.{name}={value!r} is invalid; it must be {bound}.")
-
-
 @dataclass
 class EnvConfig:
     name: str = MISSING  # short name: hopper, walker2d, ...
@@ -83,7 +65,7 @@ class EnvConfig:
     num_envs: int = 1  # > 1: TorchRL ParallelEnv
 
     def __post_init__(self):
-        _positive(self, "delay", "max_episode_steps", "num_envs")
+        check_positive(self, "delay", "max_episode_steps", "num_envs")
 
 
 @dataclass
@@ -98,9 +80,9 @@ class AgentConfig:
     polyak: float = 0.995
 
     def __post_init__(self):
-        _finite(self)
+        check_finite(self)
         self.name = None if self.name is None else Agent(self.name)
-        _positive(self, "batch_size", "update_every", "updates_per_round")
+        check_positive(self, "batch_size", "update_every", "updates_per_round")
         if not 0 < self.gamma <= 1 or not 0 <= self.polyak < 1:
             raise ValueError(
                 f"config: agent.gamma={self.gamma} must be in (0, 1], agent.polyak={self.polyak} in [0, 1)."
@@ -122,10 +104,10 @@ class SACConfig:
     impl: str = "compiled"
 
     def __post_init__(self):
-        _finite(self)
+        check_finite(self)
         if self.impl not in ("compiled", "torchrl"):
             raise ValueError(f"config: sac.impl={self.impl!r}; expected compiled or torchrl.")
-        _positive(self, "actor_lr", "qvalue_lr", "alpha_lr", "alpha_init")
+        check_positive(self, "actor_lr", "qvalue_lr", "alpha_lr", "alpha_init")
 
 
 @dataclass
@@ -145,11 +127,11 @@ class TD3Config:
     impl: str = "compiled"
 
     def __post_init__(self):
-        _finite(self)
+        check_finite(self)
         if self.impl not in ("compiled", "torchrl"):
             raise ValueError(f"config: td3.impl={self.impl!r}; expected compiled or torchrl.")
-        _positive(self, "actor_lr", "qvalue_lr", "policy_delay")
-        _positive(self, "exploration_noise", "policy_noise", "noise_clip", allow_zero=True)
+        check_positive(self, "actor_lr", "qvalue_lr", "policy_delay")
+        check_positive(self, "exploration_noise", "policy_noise", "noise_clip", allow_zero=True)
 
 
 @dataclass
@@ -187,16 +169,16 @@ class RewardConfig:
     rrd_lr: float = 3e-4
 
     def __post_init__(self):
-        _finite(self)
+        check_finite(self)
         self.source = None if self.source is None else RewardSource(self.source)
-        _positive(self, "rrd_episodes", "rrd_subset_size", "rrd_lr")
+        check_positive(self, "rrd_episodes", "rrd_subset_size", "rrd_lr")
         if isinstance(self.group_size, bool) or not isinstance(self.group_size, int) or self.group_size < 2:
             raise ValueError(f"config: reward.group_size={self.group_size!r} must be an integer >= 2.")
         if self.precision not in ("fp32", "bf16", "auto"):
             raise ValueError(f"config: reward.precision={self.precision!r}; expected fp32, bf16 or auto.")
         self.arch = None if self.arch is None else Preset(self.arch)
-        _positive(self, "num_members", "update_every", "steps_per_update", "num_pairs", "lr", "kendall_episodes")
-        _positive(self, "steps_per_episode")
+        check_positive(self, "num_members", "update_every", "steps_per_update", "num_pairs", "lr", "kendall_episodes")
+        check_positive(self, "steps_per_episode")
         if self.subset_draw not in ("uniform", "stratified"):
             raise ValueError(f"config: reward.subset_draw={self.subset_draw!r}; expected uniform, stratified.")
         if not isinstance(self.common_offsets, bool):
@@ -212,7 +194,7 @@ class RewardConfig:
                 f"but reward.subset_draw={self.subset_draw}; set reward.subset_draw=stratified or "
                 "reward.common_offsets=false."
             )
-        _positive(self, "weight_decay", allow_zero=True)
+        check_positive(self, "weight_decay", allow_zero=True)
         if self.kernel not in KERNELS:
             raise ValueError(f"config: reward.kernel={self.kernel!r}; expected one of {', '.join(KERNELS)}.")
         if self.discount is not None and not 0 < self.discount <= 1:
@@ -258,7 +240,7 @@ class LoggerConfig:
                     f"config: logger.backends={given!r} has {backend!r}, but the {package} package is not "
                     f"installed; pip install {package}, or drop {backend} from logger.backends."
                 )
-        _positive(self, "log_interval")
+        check_positive(self, "log_interval")
 
     @property
     def active_backends(self) -> list[str]:
@@ -297,11 +279,11 @@ class TrainConfig:
         self.preset = Preset(self.preset)
         self.algo = None if self.algo is None else Algo(self.algo)
         _resolve_algo(self)
-        _positive(self, "total_steps", "eval_interval", "eval_episodes", "checkpoint_interval")
+        check_positive(self, "total_steps", "eval_interval", "eval_episodes", "checkpoint_interval")
         if self.num_threads is not None:
-            _positive(self, "num_threads")
-        _positive(self, "buffer_size")
-        _positive(self, "warmup_steps", allow_zero=True)
+            check_positive(self, "num_threads")
+        check_positive(self, "buffer_size")
+        check_positive(self, "warmup_steps", allow_zero=True)
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"config: seed={self.seed!r} is invalid; it must be an integer >= 0.")
         if self.warmup_steps >= self.total_steps:
@@ -314,7 +296,7 @@ class TrainConfig:
                 f"config: reward.update_every={self.reward.update_every} must be below total_steps="
                 f"{self.total_steps}: SAC waits for the first reward update, so it would hardly train."
             )
-        _check_device(self.device)
+        check_device_name(self.device)
         if self.warmup_policy not in (None, "random", "policy"):
             raise ValueError(f"config: warmup_policy={self.warmup_policy!r}; expected random or policy.")
         if self.collection not in ("auto", "lean", "torchrl"):
@@ -329,12 +311,6 @@ class TrainConfig:
                 f"config: agent.update_every={self.agent.update_every} must be a multiple of "
                 f"env.num_envs={self.env.num_envs}."
             )
-
-
-def _check_device(device: str) -> None:
-    kind, _, index = device.partition(":")
-    if device != "cpu" and not (kind == "cuda" and (index == "" or index.isdigit())):
-        raise ValueError(f"config: device={device!r}; expected cpu or cuda[:N].")
 
 
 def _resolve_algo(cfg: TrainConfig) -> None:

@@ -45,7 +45,8 @@ from pathlib import Path
 
 import numpy as np
 
-from torchrl_sors.plot import LABELS, _groups, _values_at, check_groups, generated_header, load_runs
+from torchrl_sors.plot import generated_header
+from torchrl_sors.runs import LABELS, _groups, _values_at, check_groups, load_runs
 
 __all__ = ["FEW", "aggregate_table", "env_scores", "env_seeds", "main"]
 

@@ -7,7 +7,6 @@ import copy
 import json
 import os
 import random
-import re
 import shutil
 import warnings
 import zipfile
@@ -16,6 +15,8 @@ from typing import Any
 
 import numpy as np
 import torch
+
+from torchrl_sors.trainer.checkpoint_dirs import by_step as _by_step
 
 __all__ = [
     "CheckpointError",
@@ -33,7 +34,6 @@ __all__ = [
 
 FORMAT = "torchrl_sors-checkpoint-v1"
 KEEP = 2  # checkpoints kept on disk; the older one is a fallback, never needed for atomicity
-_NAME = re.compile(r"step_(\d+)")  # step_000001500 as written; step_1500 (a hand copy) is read too
 
 
 class CheckpointError(RuntimeError):
@@ -107,20 +107,6 @@ def save_checkpoint(root: Path, step: int, state: dict[str, Any]) -> Path:
     _fsync_dir(root)
     _rotate(root, final)
     return final
-
-
-def _step_of(path: Path) -> int | None:
-    """The training step in a checkpoint directory's name (``step_<N>``, zero-padded or not), or None
-    for anything else (a ``.tmp_*`` write in progress, the ``latest`` pointer, other files)."""
-    match = _NAME.fullmatch(path.name)
-    return int(match.group(1)) if match and path.is_dir() else None
-
-
-def _by_step(root: Path) -> list[tuple[int, Path]]:
-    """The checkpoint directories in ``root`` with their steps, newest (highest step) first, whatever
-    their names' padding (``step_100000`` is newer than ``step_20000``)."""
-    found = [(step, p) for p in root.iterdir() if (step := _step_of(p)) is not None] if root.is_dir() else []
-    return sorted(found, key=lambda item: (-item[0], item[1].name))
 
 
 def _looks_intact(path: Path) -> bool:

@@ -6,11 +6,12 @@ before any file of the run is touched."""
 from __future__ import annotations
 
 import json
-import re
 from enum import Enum
 from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
+
+from torchrl_sors.trainer.checkpoint_dirs import by_step
 
 __all__ = [
     "IMPLEMENTATION",
@@ -39,8 +40,6 @@ IMPLEMENTATION = (
 #: evaluation and checkpoints. Everything else decides what is learned, and a resume refuses to change it.
 RESUMABLE = ("total_steps", "eval_interval", "eval_episodes", "checkpoint_interval", "logger", *IMPLEMENTATION)
 
-_STEP = re.compile(r"step_(\d+)$")
-
 
 class ResumeRefused(ValueError):
     """A resume that would change what the run learns, or that its checkpoints cannot give."""
@@ -54,17 +53,13 @@ def resumable(key: str) -> bool:
 def checkpoint_steps(run_dir: Path) -> list[int]:
     """The steps of the checkpoint directories under ``run_dir/checkpoints``, newest first, read from
     their names (no checkpoint is loaded). Empty where none was written."""
-    root = Path(run_dir) / "checkpoints"
-    if not root.is_dir():
-        return []
-    steps = [int(m.group(1)) for p in root.iterdir() if p.is_dir() and (m := _STEP.match(p.name))]
-    return sorted(steps, reverse=True)
+    return [step for step, _ in by_step(Path(run_dir) / "checkpoints")]
 
 
 def _meta_step(run_dir: Path, step: int) -> int | None:
     """The step that a checkpoint's meta.json records (None where it is unreadable)."""
-    for path in (Path(run_dir) / "checkpoints").glob("step_*"):
-        if (m := _STEP.match(path.name)) and int(m.group(1)) == step:
+    for found, path in by_step(Path(run_dir) / "checkpoints"):
+        if found == step:
             try:
                 return int(json.loads((path / "meta.json").read_text())["step"])
             except (OSError, ValueError, KeyError, TypeError):

@@ -1,0 +1,32 @@
+"""The value checks the config dataclasses share (:mod:`torchrl_sors.config`): each raises a
+``ValueError`` that names the field, the bad value and what would be valid."""
+
+from __future__ import annotations
+
+import math
+
+__all__ = ["check_device_name", "check_finite", "check_positive"]
+
+
+def check_finite(obj) -> None:
+    """Refuses a NaN or infinite float setting (``sac.actor_lr=nan``) before it reaches an optimiser."""
+    for name, value in vars(obj).items():
+        values = value if isinstance(value, (list, tuple)) else [value]
+        if any(isinstance(v, float) and not math.isfinite(v) for v in values):
+            raise ValueError(f"config: {type(obj).__name__}.{name}={value!r} is invalid; it must be a finite number.")
+
+
+def check_positive(obj, *names: str, allow_zero: bool = False) -> None:
+    for name in names:
+        value = getattr(obj, name)
+        if value is None:
+            continue
+        if value < 0 or (value == 0 and not allow_zero):
+            bound = ">= 0" if allow_zero else "> 0"
+            raise ValueError(f"config: {type(obj).__name__}.{name}={value!r} is invalid; it must be {bound}.")
+
+
+def check_device_name(device: str) -> None:
+    kind, _, index = device.partition(":")
+    if device != "cpu" and not (kind == "cuda" and (index == "" or index.isdigit())):
+        raise ValueError(f"config: device={device!r}; expected cpu or cuda[:N].")
