@@ -210,9 +210,10 @@ def _write_run(run_dir, cfg, seed, records=None):
 
 
 def _row(text, seed):
-    """The provenance table's row of ``seed`` (the diagnostics table above it has rows of the same start)."""
+    """The provenance table's row of ``seed`` (the diagnostics table above it has rows of the same start);
+    the smoke config's SORS runs the default estimator, 50 stratified steps (the line sors_s50c)."""
     table = text[text.index("| env | method | seed | commit | CPU | starts |") :]
-    return next(line for line in table.splitlines() if line.startswith(f"| hopper | SORS | {seed} | "))
+    return next(line for line in table.splitlines() if line.startswith(f"| hopper | sors_s50c | {seed} | "))
 
 
 def test_plot_details_names_each_runs_commits_and_cpus(tmp_path, cfg, capsys, monkeypatch):

@@ -136,3 +136,29 @@ def test_a_td3_run_from_before_td3_impl_goes_on_with_torchrls_eager_td3loss():
 def test_any_config_from_before_td3_impl_loads_with_td3_impl_torchrl(path):
     assert "td3" not in OmegaConf.load(path)  # SAC runs from before TD3 existed
     assert load_saved(path)[0].td3.impl == "torchrl"
+
+
+@pytest.mark.parametrize("path", COMMITTED, ids=[str(p.parent.relative_to(RESULTS)) for p in COMMITTED])
+def test_every_committed_run_goes_on_with_the_reward_estimator_it_ran(path):
+    # whole episodes before reward.steps_per_episode existed, uniform draws before reward.subset_draw:
+    # not today's defaults (steps_per_episode=auto, stratified), which a resume must not switch to
+    raw = OmegaConf.load(path).get("reward", {})
+    cfg = OmegaConf.to_object(load_saved(path)[0])
+    implementation_here(cfg, given=[])  # a saved kernel this CPU lacks goes back to auto, as a resume does
+    cfg = apply_preset(cfg)
+    assert cfg.reward.steps_per_episode == raw.get("steps_per_episode")
+    assert cfg.reward.subset_draw == raw.get("subset_draw", "uniform")
+    assert cfg.reward.common_offsets is raw.get("common_offsets", False)
+
+
+def test_a_sors_config_from_before_the_estimator_keys_keeps_whole_episodes():
+    raw = OmegaConf.load(TD3_BEFORE_IMPL)
+    assert raw.reward.source == "sors" and "steps_per_episode" not in raw.reward
+    cfg = apply_preset(OmegaConf.to_object(load_saved(TD3_BEFORE_IMPL)[0]))
+    assert (cfg.reward.steps_per_episode, cfg.reward.subset_draw, cfg.reward.common_offsets) == (None, "uniform", False)
+    fresh = apply_preset(TrainConfig(env=cfg.env, algo="sors"))  # a new run: the stratified default
+    assert (fresh.reward.steps_per_episode, fresh.reward.subset_draw, fresh.reward.common_offsets) == (
+        50,
+        "stratified",
+        True,
+    )

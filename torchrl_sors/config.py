@@ -8,12 +8,13 @@ Hydra/OmegaConf check types when the config is composed (``algo=ppo`` is refused
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 from enum import Enum
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from torchrl_sors.config_checks import check_device_name, check_finite, check_positive
+from torchrl_sors.config_checks import check_device_name, check_finite, check_positive, check_subset
 
 __all__ = ["Algo", "Agent", "AgentConfig", "RewardSource", "TD3Config", "run_label", "Preset", "EnvConfig"]
 __all__ += ["SACConfig", "RewardConfig", "LoggerConfig", "TrainConfig", "apply_preset"]
@@ -28,6 +29,10 @@ class Algo(str, Enum):
 # modules.step_rewards.KERNELS, repeated so that the CLI validates a config before torch loads
 # (tests/test_trainer.py checks that the two agree)
 KERNELS = ("auto", "onednn", "autograd")
+
+#: reward.steps_per_episode=auto under preset=released: stratified K=50 with common offsets, the fastest
+#: setting that orders held-out episodes as well as whole ones (benchmarks/reward_quality/README.md)
+SUBSET_STEPS = 50
 
 
 class RewardSource(str, Enum):
@@ -153,13 +158,16 @@ class RewardConfig:
     precision: str = "auto"  # auto | fp32 | bf16 (input precision of the reward net's products; auto: bf16 on
     # CPUs with bf16 matrix units, fp32 elsewhere and off the CPU; resolved when the run starts)
     kernel: str = "auto"  # auto | onednn | autograd (how the reward SGD step runs; see PreferenceLoss)
-    # each episode's return from K random steps of it, scaled by T/K (None: the paper's whole-episode sums)
-    steps_per_episode: int | None = None
-    # how those K steps are drawn: uniform (K distinct random steps) | stratified (K equal strata, one
-    # random step each, weighted by its stratum's length); common_offsets: stratified with the same
-    # in-stratum fraction per stratum for every episode of a pair (or group)
-    subset_draw: str = "uniform"
-    common_offsets: bool = False
+    # each episode's return in the loss from K of its steps, scaled to its length: an int K; null: whole
+    # episodes (the paper's sums); auto: K=SUBSET_STEPS for reward=sors under preset=released (the
+    # offline benchmark's fastest winner, reward_quality/README.md), whole episodes under preset=paper
+    # (its discounted sums) and for the other sources. How the K steps are drawn: stratified (one
+    # random step in each of K equal strata, weighted by its length) | uniform (K distinct steps, T/K
+    # each); common_offsets: the same in-stratum fractions for every episode of a pair (or group),
+    # None: true with stratified draws. Resolved into the run's config.yaml.
+    steps_per_episode: Any = "auto"
+    subset_draw: str = "stratified"
+    common_offsets: bool | None = None
     concurrent: bool = False  # reward rounds on a background thread, SAC one round staler (2-core CPUs)
     # reward=rrd: episodes per least-squares batch, steps drawn from each (|I|), net size; one round
     # of agent.updates_per_round steps of rrd_lr before each agent round
@@ -178,22 +186,7 @@ class RewardConfig:
             raise ValueError(f"config: reward.precision={self.precision!r}; expected fp32, bf16 or auto.")
         self.arch = None if self.arch is None else Preset(self.arch)
         check_positive(self, "num_members", "update_every", "steps_per_update", "num_pairs", "lr", "kendall_episodes")
-        check_positive(self, "steps_per_episode")
-        if self.subset_draw not in ("uniform", "stratified"):
-            raise ValueError(f"config: reward.subset_draw={self.subset_draw!r}; expected uniform, stratified.")
-        if not isinstance(self.common_offsets, bool):
-            raise ValueError(f"config: reward.common_offsets={self.common_offsets!r} must be true or false.")
-        if self.subset_draw == "stratified" and self.steps_per_episode is None:
-            raise ValueError(
-                "config: reward.subset_draw=stratified cuts each episode into reward.steps_per_episode=K strata, "
-                "but reward.steps_per_episode=None (whole episodes); set reward.steps_per_episode=K."
-            )
-        if self.common_offsets and self.subset_draw != "stratified":
-            raise ValueError(
-                "config: reward.common_offsets=true shares the in-stratum offsets of reward.subset_draw=stratified, "
-                f"but reward.subset_draw={self.subset_draw}; set reward.subset_draw=stratified or "
-                "reward.common_offsets=false."
-            )
+        check_subset(self)
         check_positive(self, "weight_decay", allow_zero=True)
         if self.kernel not in KERNELS:
             raise ValueError(f"config: reward.kernel={self.kernel!r}; expected one of {', '.join(KERNELS)}.")
@@ -376,6 +369,11 @@ def apply_preset(cfg: TrainConfig) -> TrainConfig:
         cfg.reward.per_member_pairs = released
     if cfg.reward.discount is None:
         cfg.reward.discount = 1.0 if released else cfg.agent.gamma
+    if cfg.reward.steps_per_episode == "auto":
+        sors = cfg.reward.source == RewardSource.sors
+        cfg.reward.steps_per_episode = SUBSET_STEPS if released and sors else None
+    if cfg.reward.common_offsets is None:
+        cfg.reward.common_offsets = cfg.reward.steps_per_episode is not None and cfg.reward.subset_draw == "stratified"
     if cfg.reward.steps_per_episode is not None and cfg.reward.discount != 1.0:
         raise ValueError(
             f"config: reward.steps_per_episode={cfg.reward.steps_per_episode} estimates undiscounted "

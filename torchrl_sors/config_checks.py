@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["check_device_name", "check_finite", "check_positive"]
+__all__ = ["check_device_name", "check_finite", "check_positive", "check_subset"]
 
 
 def check_finite(obj) -> None:
@@ -30,3 +30,26 @@ def check_device_name(device: str) -> None:
     kind, _, index = device.partition(":")
     if device != "cpu" and not (kind == "cuda" and (index == "" or index.isdigit())):
         raise ValueError(f"config: device={device!r}; expected cpu or cuda[:N].")
+
+
+def check_subset(rc) -> None:
+    """``reward.steps_per_episode`` (auto, null or K > 0), ``subset_draw`` and ``common_offsets``."""
+    steps = rc.steps_per_episode
+    if steps not in ("auto", None) and (isinstance(steps, bool) or not isinstance(steps, int) or steps <= 0):
+        raise ValueError(
+            f"config: reward.steps_per_episode={steps!r}; expected auto, null (whole episodes) or an integer K > 0."
+        )
+    if rc.subset_draw not in ("uniform", "stratified"):
+        raise ValueError(f"config: reward.subset_draw={rc.subset_draw!r}; expected stratified or uniform.")
+    if rc.common_offsets not in (None, True, False):
+        raise ValueError(f"config: reward.common_offsets={rc.common_offsets!r} must be true, false or null.")
+    if rc.common_offsets and (steps is None or rc.subset_draw != "stratified"):
+        raise ValueError(
+            "config: reward.common_offsets=true shares the in-stratum offsets of reward.subset_draw=stratified "
+            f"steps, but reward.subset_draw={rc.subset_draw}, reward.steps_per_episode={_shown(steps)}; set "
+            "reward.common_offsets=false, or a stratified draw of K steps."
+        )
+
+
+def _shown(value) -> str:
+    return "null" if value is None else str(value)

@@ -6,11 +6,16 @@ from omegaconf import DictConfig, OmegaConf
 
 from torchrl_sors.config import TrainConfig
 
-__all__ = ["LEGACY_TD3_IMPL", "MOVED", "REMOVED", "load_saved"]
+__all__ = ["LEGACY_SUBSETS", "LEGACY_TD3_IMPL", "MOVED", "REMOVED", "load_saved"]
 
 #: ``td3.impl`` of a config saved before the option (commit 4805668): TD3 then ran TorchRL's
 #: ``TD3Loss`` eagerly, today's ``td3.impl=torchrl``; ``compiled`` is the default of new runs only.
 LEGACY_TD3_IMPL = "torchrl"
+
+#: The reward estimator's keys of a config saved before each existed, as those runs ran: whole episodes
+#: before reward.steps_per_episode; uniform draws before reward.subset_draw (stratified and
+#: reward.steps_per_episode=auto are the defaults of new runs only).
+LEGACY_SUBSETS = {"steps_per_episode": None, "subset_draw": "uniform", "common_offsets": False}
 
 #: Keys since renamed: a saved run config that names the old key loads with the new one.
 MOVED = {f"sac.{k}": f"agent.{k}" for k in ("batch_size", "update_every", "updates_per_round", "gamma", "polyak")}
@@ -40,7 +45,8 @@ def load_saved(path) -> tuple[DictConfig, list[str]]:
 
     Removed options are dropped; ``sac.impl=fused`` becomes ``compiled`` (the same losses, to float
     summation order) and ``reward.kernel=chunked`` becomes ``auto``; a config saved before
-    ``td3.impl`` existed goes on with TD3's eager update (``LEGACY_TD3_IMPL``), the one it ran with.
+    ``td3.impl`` existed goes on with TD3's eager update (``LEGACY_TD3_IMPL``), the one it ran with,
+    and one saved before the reward estimator's keys with the estimator it ran (``LEGACY_SUBSETS``).
     Renamed keys (``MOVED``; the agent's name, once ``agent: sac``, is ``agent.name``) load under
     their new names."""
     saved = OmegaConf.load(path)
@@ -62,6 +68,10 @@ def load_saved(path) -> tuple[DictConfig, list[str]]:
                 notes.append(f"{key}={_shown(value)} is no longer an option: {what}")
     if OmegaConf.select(saved, "td3.impl") is None:  # saved before td3.impl: TD3 ran TD3Loss eagerly
         OmegaConf.update(saved, "td3.impl", LEGACY_TD3_IMPL, force_add=True)
+    reward = saved.get("reward") or {}
+    for key, value in LEGACY_SUBSETS.items():
+        if key not in reward:
+            OmegaConf.update(saved, f"reward.{key}", value, force_add=True)
     for key, old, new in (("sac.impl", "fused", "compiled"), ("reward.kernel", "chunked", "auto")):
         if OmegaConf.select(saved, key) == old:
             OmegaConf.update(saved, key, new)

@@ -181,8 +181,10 @@ def train_offline(train: EpisodeDataset, setting: str, *, seed: int, rounds: int
     options = dict(SETTINGS[setting])
     observation_only = options.pop("observation_only", False)
     env_cfg = EnvConfig(name=train.env_name, id=train.env_id)
-    # fp32 unless the setting says otherwise: the reference every setting is read against
-    rc = RewardConfig(**{"source": "sors", "steps_per_update": steps_per_round, "precision": "fp32", **options})
+    # fp32 on whole episodes unless the setting says otherwise: the reference every setting is read
+    # against (not the trainer's default estimator, which this benchmark chose)
+    whole = {"steps_per_episode": None, "subset_draw": "uniform", "common_offsets": False}
+    rc = RewardConfig(**{"source": "sors", "steps_per_update": steps_per_round, "precision": "fp32", **whole, **options})
     cfg = apply_preset(TrainConfig(env=env_cfg, reward=rc, seed=seed, total_steps=10**9))  # the presets' choices
     env = make_env(env_cfg, seed=seed)  # the specs the nets are built from
     torch.manual_seed(seed)

@@ -88,7 +88,8 @@ class SORSReward(RewardSource):
             "discount": rc.discount,
             "generator": torch.Generator().manual_seed(seed + 7919) if rc.concurrent else None,
             "steps_per_episode": rc.steps_per_episode,
-            "subset_draw": rc.subset_draw,
+            # the draw of K steps; with whole episodes (None) there is none to choose
+            "subset_draw": "uniform" if rc.steps_per_episode is None else rc.subset_draw,
             "common_offsets": rc.common_offsets,
         }
         if rc.group_size == 2:
