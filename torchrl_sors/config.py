@@ -8,8 +8,8 @@ Hydra/OmegaConf check types when the config is composed (``algo=ppo`` is refused
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
 from enum import Enum
+from typing import Any
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf

@@ -184,7 +184,8 @@ def train_offline(train: EpisodeDataset, setting: str, *, seed: int, rounds: int
     # fp32 on whole episodes unless the setting says otherwise: the reference every setting is read
     # against (not the trainer's default estimator, which this benchmark chose)
     whole = {"steps_per_episode": None, "subset_draw": "uniform", "common_offsets": False}
-    rc = RewardConfig(**{"source": "sors", "steps_per_update": steps_per_round, "precision": "fp32", **whole, **options})
+    base = {"source": "sors", "steps_per_update": steps_per_round, "precision": "fp32", **whole}
+    rc = RewardConfig(**{**base, **options})
     cfg = apply_preset(TrainConfig(env=env_cfg, reward=rc, seed=seed, total_steps=10**9))  # the presets' choices
     env = make_env(env_cfg, seed=seed)  # the specs the nets are built from
     torch.manual_seed(seed)
