@@ -34,6 +34,20 @@ def test_throughput_benchmark_reports_steps_and_split():
     assert "start-up (imports, env, nets)" in out
 
 
+def test_round_profile_splits_the_window_into_phases_that_add_up_and_counts_flops():
+    out = run("round_profile.py", "--env", "Hopper-v5", "--steps", "1000")
+    assert "1 reward rounds (100 SGD steps)" in out  # one reward round inside the window
+    rows = [line.split(" | ") for line in out.splitlines() if line.startswith("| ") and " % |" in line]
+    assert len(rows) == 9
+    shares = [float(row[-1].rstrip(" %|")) for row in rows]
+    assert abs(sum(shares) - 100.0) < 0.5  # collection is the rest: the phases cover the window
+    timed = {row[0].lstrip("| "): float(row[1]) for row in rows}
+    assert timed["reward: loss forward"] > 0 and timed["SAC: update (compiled)"] > 0
+    flops = next(line for line in out.splitlines() if line.startswith("FLOPs:"))
+    assert float(flops.split("reward SGD step ")[1].split(" MFLOP")[0]) > 0
+    assert sum(line.startswith("floor ") for line in out.splitlines()) == 3
+
+
 def test_reward_alignment_restores_a_sors_run_and_agrees_with_its_own_diagnostics(tmp_path):
     import numpy as np
     from omegaconf import OmegaConf
