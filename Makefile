@@ -91,16 +91,18 @@ reproduce-halfcheetah-k: setup
 		hydra.sweep.dir=benchmarks/results/halfcheetah_200k/runs_k$(K) 'hydra.sweep.subdir=$${sors_run_name:_}'
 	$(MAKE) tables-halfcheetah-k K=$(K)
 
-# Issue 37: SORS with today's default estimator (50 stratified steps, common offsets: the line
-# sors_s50c) on HalfCheetah 200k and Hopper 100k, seeds 0-2, beside the committed whole-episode
-# lines of the same seeds (SORS, SAC-delayed, SAC-dense), into runs_s50c/ of each.
-reproduce-default-estimator: setup
-	$(PY) -m torchrl_sors.train -m seed=0,1,2 algo=sors +env=halfcheetah total_steps=200000 num_threads=1 \
-		checkpoint_interval=10000 logger.wandb=disabled logger.progress=false \
+# Issue 37: SORS with each return from 50 stratified steps with common offsets (the offline winner:
+# the line sors_s50c) on HalfCheetah 200k and Hopper 100k, seeds 0-2, beside the committed
+# whole-episode lines of the same seeds (SORS, SAC-delayed, SAC-dense), into runs_s50c/ of each;
+# and Hopper's whole-episode SORS again at this code (runs_whole/), the control.
+reproduce-s50c: setup
+	$(PY) -m torchrl_sors.train -m seed=0,1,2 algo=sors reward.steps_per_episode=50 +env=halfcheetah \
+		total_steps=200000 num_threads=1 checkpoint_interval=10000 logger.wandb=disabled logger.progress=false \
 		hydra.sweep.dir=benchmarks/results/halfcheetah_200k/runs_s50c 'hydra.sweep.subdir=$${sors_run_name:_}'
-	$(PY) -m torchrl_sors.train -m seed=0,1,2 algo=sors +env=hopper total_steps=100000 num_threads=1 \
-		checkpoint_interval=10000 logger.wandb=disabled logger.progress=false \
-		hydra.sweep.dir=$(HOPPER_100K)/runs_s50c 'hydra.sweep.subdir=$${sors_run_name:_}'
+	for steps in 50 null; do dir=$$([ $$steps = null ] && echo whole || echo s50c); \
+		$(PY) -m torchrl_sors.train -m seed=0,1,2 algo=sors reward.steps_per_episode=$$steps +env=hopper \
+		total_steps=100000 num_threads=1 checkpoint_interval=10000 logger.wandb=disabled logger.progress=false \
+		hydra.sweep.dir=$(HOPPER_100K)/runs_$$dir 'hydra.sweep.subdir=$${sors_run_name:_}' || exit 1; done
 	$(MAKE) tables-halfcheetah-s50c tables-hopper-s50c
 
 # Issue 22: the same for Swimmer-v5, Ant-v5 and Humanoid-v5; SEEDS=3,4 adds seeds (HalfCheetah's five).
@@ -123,7 +125,7 @@ write-results: setup
 
 # The figures and tables of the committed runs, from their CSVs alone (no training): each reproduce
 # target ends with its own. Every table file's first line is the command that wrote it.
-.PHONY: tables tables-hopper tables-hopper-td3 tables-halfcheetah-k tables-halfcheetah-s50c tables-hopper-s50c reproduce-default-estimator
+.PHONY: tables tables-hopper tables-hopper-td3 tables-halfcheetah-k tables-halfcheetah-s50c tables-hopper-s50c reproduce-s50c
 TASKS_200K := tables-walker2d tables-halfcheetah tables-swimmer tables-ant tables-humanoid
 tables: tables-hopper tables-hopper-td3 tables-halfcheetah-k tables-halfcheetah-s50c tables-hopper-s50c $(TASKS_200K) stats
 
@@ -147,8 +149,8 @@ tables-halfcheetah-s50c: setup
 		--out benchmarks/results/halfcheetah_200k/figure_s50c.png --table benchmarks/results/halfcheetah_200k/table_s50c.md
 
 tables-hopper-s50c: setup
-	$(PY) -m torchrl_sors.plot $(HOPPER_100K)/runs/hopper_sors_seed* $(HOPPER_100K)/runs/hopper_sac_seed* \
-		$(HOPPER_100K)/runs/hopper_sac_dense_seed* $(HOPPER_100K)/runs_s50c \
+	$(PY) -m torchrl_sors.plot $(HOPPER_100K)/runs_whole $(HOPPER_100K)/runs_s50c $(HOPPER_100K)/runs/hopper_sac_seed* \
+		$(HOPPER_100K)/runs/hopper_sac_dense_seed* \
 		--ema 0.6 --steps $(HOPPER_STEPS) $(REFERENCE) --details \
 		--out $(HOPPER_100K)/figure_s50c.png --table $(HOPPER_100K)/table_s50c.md
 

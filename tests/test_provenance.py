@@ -210,10 +210,9 @@ def _write_run(run_dir, cfg, seed, records=None):
 
 
 def _row(text, seed):
-    """The provenance table's row of ``seed`` (the diagnostics table above it has rows of the same start);
-    the smoke config's SORS runs the default estimator, 50 stratified steps (the line sors_s50c)."""
+    """The provenance table's row of ``seed`` (the diagnostics table above it has rows of the same start)."""
     table = text[text.index("| env | method | seed | commit | CPU | starts |") :]
-    return next(line for line in table.splitlines() if line.startswith(f"| hopper | sors_s50c | {seed} | "))
+    return next(line for line in table.splitlines() if line.startswith(f"| hopper | SORS | {seed} | "))
 
 
 def test_plot_details_names_each_runs_commits_and_cpus(tmp_path, cfg, capsys, monkeypatch):
@@ -237,11 +236,16 @@ def test_plot_details_names_each_runs_commits_and_cpus(tmp_path, cfg, capsys, mo
     assert "| 3333333333 | CPU A (no AVX-512/AMX) | start: finished@1500 |" in _row(out, 2)
 
 
-def test_committed_benchmark_runs_predate_provenance():
+def test_committed_benchmark_runs_say_whether_they_have_a_record():
     results = ROOT / "benchmarks" / "results" / "hopper_100k"
     if not results.is_dir():
         pytest.skip("no committed hopper_100k runs")
     from torchrl_sors.plot import load_runs, provenance
 
-    rows = provenance(load_runs([results])).splitlines()[2:]
-    assert rows and all(NO_RECORD in row for row in rows)
+    runs = load_runs([results])
+    rows = provenance(runs).splitlines()[2:]
+    assert len(rows) == len(runs)
+    recorded = sum((run.path / "provenance.jsonl").is_file() for run in runs)
+    assert sum(NO_RECORD not in row for row in rows) == recorded > 0  # the runs_s50c runs carry their records
+    assert all(NO_RECORD not in row for row in rows if "| sors_s50c |" in row)
+    assert any(NO_RECORD in row for row in rows)  # the older runs say they have none

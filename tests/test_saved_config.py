@@ -7,7 +7,7 @@ from omegaconf import OmegaConf
 
 from tests.test_trainer import tiny_config
 from torchrl_sors.config import Agent, RewardSource, TrainConfig, apply_preset, run_label
-from torchrl_sors.saved_config import MOVED, REMOVED, load_saved
+from torchrl_sors.saved_config import LEGACY_AUTO_STEPS, MOVED, REMOVED, load_saved
 from torchrl_sors.trainer import Trainer
 from torchrl_sors.trainer.resume import implementation_here
 
@@ -138,7 +138,10 @@ def test_any_config_from_before_td3_impl_loads_with_td3_impl_torchrl(path):
     assert load_saved(path)[0].td3.impl == "torchrl"
 
 
-@pytest.mark.parametrize("path", COMMITTED, ids=[str(p.parent.relative_to(RESULTS)) for p in COMMITTED])
+RUN_CONFIGS = [p for p in COMMITTED if p.parent.name != ".hydra"]  # resolved as each run started (train.py)
+
+
+@pytest.mark.parametrize("path", RUN_CONFIGS, ids=[str(p.parent.relative_to(RESULTS)) for p in RUN_CONFIGS])
 def test_every_committed_run_goes_on_with_the_reward_estimator_it_ran(path):
     # whole episodes before reward.steps_per_episode existed, uniform draws before reward.subset_draw:
     # not today's defaults (steps_per_episode=auto, stratified), which a resume must not switch to
@@ -156,9 +159,24 @@ def test_a_sors_config_from_before_the_estimator_keys_keeps_whole_episodes():
     assert raw.reward.source == "sors" and "steps_per_episode" not in raw.reward
     cfg = apply_preset(OmegaConf.to_object(load_saved(TD3_BEFORE_IMPL)[0]))
     assert (cfg.reward.steps_per_episode, cfg.reward.subset_draw, cfg.reward.common_offsets) == (None, "uniform", False)
-    fresh = apply_preset(TrainConfig(env=cfg.env, algo="sors"))  # a new run: the stratified default
+    fresh = TrainConfig(env=cfg.env, algo="sors")  # a new run asking for K steps: stratified, common offsets
+    fresh.reward.steps_per_episode = 50
+    fresh = apply_preset(fresh)
     assert (fresh.reward.steps_per_episode, fresh.reward.subset_draw, fresh.reward.common_offsets) == (
         50,
         "stratified",
         True,
     )
+
+
+def test_hydras_record_of_a_run_from_when_auto_was_the_default_loads_as_it_ran():
+    # e8d474b-57a5015: reward.steps_per_episode=auto, K=50 for SORS under the released preset
+    for run in sorted(RESULTS.glob("*/runs_s50c/*_sors_seed0")):
+        assert OmegaConf.load(run / ".hydra" / "config.yaml").reward.steps_per_episode == "auto"
+        loaded = apply_preset(OmegaConf.to_object(load_saved(run / ".hydra" / "config.yaml")[0]))
+        assert (
+            loaded.reward.steps_per_episode
+            == LEGACY_AUTO_STEPS
+            == OmegaConf.load(run / "config.yaml").reward.steps_per_episode
+        )
+        assert loaded.reward.common_offsets is True

@@ -7,7 +7,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from tests.random_episodes import random_hopper_batches
 from tests.test_trainer import tiny_config
 from torchrl_sors import PreferenceLoss, RewardEnsemble, TrajectoryGroupSampler, TrajectoryPairSampler
-from torchrl_sors.config import Preset, RewardConfig, TrainConfig, apply_preset
+from torchrl_sors.config import Preset, TrainConfig, apply_preset
 from torchrl_sors.trainer import Trainer
 
 
@@ -285,11 +285,11 @@ def test_the_config_validates_the_subset_draw():
     with pytest.raises(ValueError, match=r"reward.common_offsets=true .* reward.steps_per_episode=null"):
         RewardConfig(steps_per_episode=None, common_offsets=True)
     for bad in (0, -3, 2.5, True, "all"):
-        with pytest.raises(ValueError, match=rf"reward.steps_per_episode={bad!r}; expected auto, null"):
+        with pytest.raises(ValueError, match=rf"reward.steps_per_episode={bad!r}; expected null"):
             RewardConfig(steps_per_episode=bad)
     with pytest.raises(ValueError, match=r"reward.common_offsets='yes' must be true, false or null"):
         RewardConfig(steps_per_episode=8, subset_draw="stratified", common_offsets="yes")
-    assert (RewardConfig().steps_per_episode, RewardConfig().subset_draw) == ("auto", "stratified")  # the defaults
+    assert (RewardConfig().steps_per_episode, RewardConfig().subset_draw) == (None, "stratified")  # the defaults
     cfg = TrainConfig(env=tiny_config().env, preset=Preset.paper)
     cfg.reward.steps_per_episode, cfg.reward.subset_draw, cfg.reward.common_offsets = 8, "stratified", True
     with pytest.raises(ValueError, match=r"reward.steps_per_episode=8 .* reward.discount=0.99 \(preset=paper\)"):
@@ -342,20 +342,17 @@ def test_a_run_with_stratified_subsets_updates_the_reward_and_the_agent(tmp_path
     assert torch.bincount(sample["episode_id"]).max() <= 16
 
 
-def test_the_default_estimator_is_stratified_k50_under_released_and_whole_episodes_elsewhere(tmp_path):
-    # issue 37: the offline benchmark's fastest winner (s50c) is reward=sors's default under the
-    # released preset; preset=paper discounts, so it keeps the paper's whole-episode sums
-    cases = {
-        (Preset.released, "sors"): (50, "stratified", True),
-        (Preset.paper, "sors"): (None, "uniform", False),  # the sampler: whole episodes, no draw
-    }
-    for (preset, algo), expected in cases.items():
-        cfg = tiny_config(preset=preset, algo=algo)
-        trainer = Trainer(cfg, tmp_path / preset.value)
-        pairs = trainer.reward.pairs
+def test_whole_episodes_by_default_and_a_subset_of_k_steps_is_stratified_with_common_offsets(tmp_path):
+    # issue 37: the offline benchmark's fastest winner (s50c) fell behind whole episodes on Hopper
+    # 100k, so whole episodes stay the default; asking for K steps gives the winner's draw
+    cases = {(None, Preset.released): (None, "uniform", False), (50, Preset.released): (50, "stratified", True)}
+    cases[None, Preset.paper] = (None, "uniform", False)  # the sampler: whole episodes, no draw to choose
+    from torchrl_sors.config import RewardConfig
+
+    for (steps, preset), expected in cases.items():
+        reward = RewardConfig(update_every=500, steps_per_update=2, steps_per_episode=steps)
+        schedule = {"total_steps": 1000, "warmup_steps": 500, "num_threads": 1}
+        cfg = apply_preset(TrainConfig(env=tiny_config().env, preset=preset, algo="sors", reward=reward, **schedule))
+        pairs = Trainer(cfg, tmp_path / f"{preset.value}{steps}").reward.pairs
         assert (pairs.steps_per_episode, pairs.subset_draw, pairs.common_offsets) == expected
         assert cfg.reward.steps_per_episode == expected[0] and cfg.reward.common_offsets is expected[2]
-    for algo in ("sac", "sac_dense"):
-        assert tiny_config(algo=algo).reward.steps_per_episode is None  # sources that read no subset
-    cfg = TrainConfig(env=tiny_config().env, reward=RewardConfig(source="rrd"))
-    assert apply_preset(cfg).reward.steps_per_episode is None

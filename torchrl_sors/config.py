@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Any
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
@@ -29,10 +28,6 @@ class Algo(str, Enum):
 # modules.step_rewards.KERNELS, repeated so that the CLI validates a config before torch loads
 # (tests/test_trainer.py checks that the two agree)
 KERNELS = ("auto", "onednn", "autograd")
-
-#: reward.steps_per_episode=auto under preset=released: stratified K=50 with common offsets, the fastest
-#: setting that orders held-out episodes as well as whole ones (benchmarks/reward_quality/README.md)
-SUBSET_STEPS = 50
 
 
 class RewardSource(str, Enum):
@@ -158,14 +153,14 @@ class RewardConfig:
     precision: str = "auto"  # auto | fp32 | bf16 (input precision of the reward net's products; auto: bf16 on
     # CPUs with bf16 matrix units, fp32 elsewhere and off the CPU; resolved when the run starts)
     kernel: str = "auto"  # auto | onednn | autograd (how the reward SGD step runs; see PreferenceLoss)
-    # each episode's return in the loss from K of its steps, scaled to its length: an int K; null: whole
-    # episodes (the paper's sums); auto: K=SUBSET_STEPS for reward=sors under preset=released (the
-    # offline benchmark's fastest winner, reward_quality/README.md), whole episodes under preset=paper
-    # (its discounted sums) and for the other sources. How the K steps are drawn: stratified (one
-    # random step in each of K equal strata, weighted by its length) | uniform (K distinct steps, T/K
-    # each); common_offsets: the same in-stratum fractions for every episode of a pair (or group),
-    # None: true with stratified draws. Resolved into the run's config.yaml.
-    steps_per_episode: Any = "auto"
+    # each episode's return in the loss from K of its steps, scaled to its length: an int K; None: whole
+    # episodes (the paper's sums). 50 with the stratified draw and common offsets is the offline
+    # benchmark's fastest winner (benchmarks/results/reward_quality/), but on Hopper 100k it fell
+    # behind whole episodes (benchmarks/results/hopper_100k/), so None stays the default. How the K
+    # steps are drawn: stratified (one random step in each of K equal strata, weighted by its length)
+    # | uniform (K distinct steps, T/K each); common_offsets: the same in-stratum fractions for every
+    # episode of a pair (or group), None: true with stratified draws. Resolved into config.yaml.
+    steps_per_episode: int | None = None
     subset_draw: str = "stratified"
     common_offsets: bool | None = None
     concurrent: bool = False  # reward rounds on a background thread, SAC one round staler (2-core CPUs)
@@ -369,9 +364,6 @@ def apply_preset(cfg: TrainConfig) -> TrainConfig:
         cfg.reward.per_member_pairs = released
     if cfg.reward.discount is None:
         cfg.reward.discount = 1.0 if released else cfg.agent.gamma
-    if cfg.reward.steps_per_episode == "auto":
-        sors = cfg.reward.source == RewardSource.sors
-        cfg.reward.steps_per_episode = SUBSET_STEPS if released and sors else None
     if cfg.reward.common_offsets is None:
         cfg.reward.common_offsets = cfg.reward.steps_per_episode is not None and cfg.reward.subset_draw == "stratified"
     if cfg.reward.steps_per_episode is not None and cfg.reward.discount != 1.0:

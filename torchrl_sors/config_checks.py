@@ -33,11 +33,11 @@ def check_device_name(device: str) -> None:
 
 
 def check_subset(rc) -> None:
-    """``reward.steps_per_episode`` (auto, null or K > 0), ``subset_draw`` and ``common_offsets``."""
+    """``reward.steps_per_episode`` (null or K > 0), ``subset_draw`` and ``common_offsets``."""
     steps = rc.steps_per_episode
-    if steps not in ("auto", None) and (isinstance(steps, bool) or not isinstance(steps, int) or steps <= 0):
+    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps <= 0):
         raise ValueError(
-            f"config: reward.steps_per_episode={steps!r}; expected auto, null (whole episodes) or an integer K > 0."
+            f"config: reward.steps_per_episode={steps!r}; expected null (whole episodes) or an integer K > 0."
         )
     if rc.subset_draw not in ("uniform", "stratified"):
         raise ValueError(f"config: reward.subset_draw={rc.subset_draw!r}; expected stratified or uniform.")

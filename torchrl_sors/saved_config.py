@@ -6,7 +6,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from torchrl_sors.config import TrainConfig
 
-__all__ = ["LEGACY_SUBSETS", "LEGACY_TD3_IMPL", "MOVED", "REMOVED", "load_saved"]
+__all__ = ["LEGACY_AUTO_STEPS", "LEGACY_SUBSETS", "LEGACY_TD3_IMPL", "MOVED", "REMOVED", "load_saved"]
 
 #: ``td3.impl`` of a config saved before the option (commit 4805668): TD3 then ran TorchRL's
 #: ``TD3Loss`` eagerly, today's ``td3.impl=torchrl``; ``compiled`` is the default of new runs only.
@@ -16,6 +16,10 @@ LEGACY_TD3_IMPL = "torchrl"
 #: before reward.steps_per_episode; uniform draws before reward.subset_draw (stratified and
 #: reward.steps_per_episode=auto are the defaults of new runs only).
 LEGACY_SUBSETS = {"steps_per_episode": None, "subset_draw": "uniform", "common_offsets": False}
+
+#: ``reward.steps_per_episode=auto``, the default between e8d474b and 57a5015 (Hydra's unresolved
+#: ``.hydra/config.yaml`` of those runs names it): K=50 for ``reward=sors`` under the released preset.
+LEGACY_AUTO_STEPS = 50
 
 #: Keys since renamed: a saved run config that names the old key loads with the new one.
 MOVED = {f"sac.{k}": f"agent.{k}" for k in ("batch_size", "update_every", "updates_per_round", "gamma", "polyak")}
@@ -72,6 +76,10 @@ def load_saved(path) -> tuple[DictConfig, list[str]]:
     for key, value in LEGACY_SUBSETS.items():
         if key not in reward:
             OmegaConf.update(saved, f"reward.{key}", value, force_add=True)
+    if OmegaConf.select(saved, "reward.steps_per_episode") == "auto":  # e8d474b-57a5015: K=50 for SORS, released
+        sors = OmegaConf.select(saved, "reward.source") in (None, "sors") and saved.get("algo") in (None, "sors")
+        released = saved.get("preset", "released") == "released"
+        OmegaConf.update(saved, "reward.steps_per_episode", LEGACY_AUTO_STEPS if sors and released else None)
     for key, old, new in (("sac.impl", "fused", "compiled"), ("reward.kernel", "chunked", "auto")):
         if OmegaConf.select(saved, key) == old:
             OmegaConf.update(saved, key, new)
