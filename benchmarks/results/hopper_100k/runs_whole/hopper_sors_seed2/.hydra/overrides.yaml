@@ -1,0 +1,9 @@
+- +env=hopper
+- algo=sors
+- reward.steps_per_episode=null
+- seed=2
+- total_steps=100000
+- num_threads=1
+- checkpoint_interval=10000
+- logger.wandb=disabled
+- logger.progress=false
