@@ -12,11 +12,12 @@ if TYPE_CHECKING:
     from torchrl_sors.data.pair_sampler import TrajectoryPairSampler
     from torchrl_sors.data.relabel_cache import RelabelCache
     from torchrl_sors.data.reward_relabel import RewardRelabel
+    from torchrl_sors.data.subset_sampler import TrajectorySubsetSampler
     from torchrl_sors.envs.delayed_reward import DelayedReward
     from torchrl_sors.modules.reward_ensemble import REWARD_PRESETS, RewardEnsemble
     from torchrl_sors.objectives.preference_loss import PreferenceLoss
     from torchrl_sors.objectives.ranking import bradley_terry_loss, episode_returns, plackett_luce_loss
-    from torchrl_sors.objectives.return_decomposition import ReturnDecompositionLoss, TrajectorySubsetSampler
+    from torchrl_sors.objectives.return_decomposition import ReturnDecompositionLoss
     from torchrl_sors.rewards.reward_learner import RewardLearner
 
 __version__ = "0.1.0"
@@ -41,7 +42,7 @@ _LAZY = {
     "episode_returns": "torchrl_sors.objectives.ranking",
     "plackett_luce_loss": "torchrl_sors.objectives.ranking",
     "ReturnDecompositionLoss": "torchrl_sors.objectives.return_decomposition",
-    "TrajectorySubsetSampler": "torchrl_sors.objectives.return_decomposition",
+    "TrajectorySubsetSampler": "torchrl_sors.data.subset_sampler",
     "RewardLearner": "torchrl_sors.rewards.reward_learner",
 }
 

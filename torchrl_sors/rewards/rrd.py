@@ -13,8 +13,9 @@ from torchrl.modules import MLP
 
 from torchrl_sors.config import RewardConfig
 from torchrl_sors.data.reward_relabel import RewardRelabel
+from torchrl_sors.data.subset_sampler import TrajectorySubsetSampler
 from torchrl_sors.objectives.preference_loss import module_step_rewards
-from torchrl_sors.objectives.return_decomposition import ReturnDecompositionLoss, TrajectorySubsetSampler
+from torchrl_sors.objectives.return_decomposition import ReturnDecompositionLoss
 from torchrl_sors.rewards.base import RewardSource, crossed
 from torchrl_sors.rewards.diagnostics import reward_diagnostics
 
