@@ -21,14 +21,9 @@ import time
 
 import gymnasium as gym
 import torch
-from omegaconf import OmegaConf
-from throughput import TimedTrainer
+from throughput import WARMUP, TimedTrainer, window_config
 from torch.utils.flop_counter import FlopCounterMode
 from torchrl._utils import timeit
-
-from torchrl_sors.config import TrainConfig, apply_preset
-
-WARMUP = 2000
 
 
 class _Timed:
@@ -97,21 +92,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3000, help="timed env steps (a multiple of 1000)")
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_args()
-    cfg = OmegaConf.merge(
-        OmegaConf.structured(TrainConfig),
-        {
-            "env": {"name": args.env.split("-")[0].lower(), "id": args.env},
-            "algo": "sors",
-            "num_threads": args.threads,
-            "total_steps": WARMUP + 100 + args.steps,
-            "eval_interval": 10**9,
-            "eval_episodes": 1,
-            "checkpoint_interval": 10**9,
-            "logger": {"wandb": "disabled", "progress": False, "log_interval": 10**9},
-        },
-        OmegaConf.from_dotlist(args.overrides),
-    )
-    cfg = apply_preset(OmegaConf.to_object(cfg))
+    cfg = window_config(args.env, "sors", args.threads, args.steps, args.overrides)
     if cfg.reward.concurrent:  # its round overlaps SAC's: no phase would be its own
         parser.error("reward.concurrent=true runs the reward round beside SAC; profile the plain schedule")
     with tempfile.TemporaryDirectory() as run_dir:
@@ -131,22 +112,21 @@ def main() -> None:
     sac_rounds = steps // cfg.agent.update_every
     sgd, updates = rounds * cfg.reward.steps_per_update, sac_rounds * cfg.agent.updates_per_round
     step_s = mujoco_step_seconds(args.env)
-    phases = [  # name, seconds in the window, per what, floor seconds in the window
-        ("reward: pair and subset draw, gather", d.get("reward_draw", 0.0), "reward", None),
-        ("reward: loss forward", d.get("reward_forward", 0.0), "reward", None),
+    phases = [  # name, seconds in the window, per what
+        ("reward: pair and subset draw, gather", d.get("reward_draw", 0.0), "reward"),
+        ("reward: loss forward", d.get("reward_forward", 0.0), "reward"),
         (
             "reward: backward and AdamW",
             d.get("reward_update", 0.0) - d.get("reward_draw", 0.0) - d.get("reward_forward", 0.0),
             "reward",
-            None,
         ),
-        ("reward: diagnostics after the round", d.get("reward_wait", 0.0), "reward", None),
-        ("SAC: buffer sample", d.get("agent_sample", 0.0) - d.get("relabel", 0.0), "sac", None),
-        ("SAC: relabel (r_theta of the batch rows)", d.get("relabel", 0.0), "sac", None),
-        ("SAC: update (compiled)", d.get("agent_update", 0.0) - d.get("agent_sample", 0.0), "sac", None),
-        ("replay extend", d.get("replay_extend", 0.0), "env", None),
+        ("reward: diagnostics after the round", d.get("reward_wait", 0.0), "reward"),
+        ("SAC: buffer sample", d.get("agent_sample", 0.0) - d.get("relabel", 0.0), "sac"),
+        ("SAC: relabel (r_theta of the batch rows)", d.get("relabel", 0.0), "sac"),
+        ("SAC: update (compiled)", d.get("agent_update", 0.0) - d.get("agent_sample", 0.0), "sac"),
+        ("replay extend", d.get("replay_extend", 0.0), "env"),
     ]
-    phases.append(("collection (env steps, policy, the rest)", wall - sum(p[1] for p in phases), "env", None))
+    phases.append(("collection (env steps, policy, the rest)", wall - sum(p[1] for p in phases), "env"))
     floors = {
         "reward forward+backward": reward_flops * sgd / peak,
         "SAC update": sac_flops * updates / peak,
@@ -159,7 +139,7 @@ def main() -> None:
     print(f"window {wall:.1f} s: {rounds} reward rounds ({sgd} SGD steps), {sac_rounds} SAC rounds ({updates} updates)")
     print("| phase | ms per unit | unit | share of the window |")
     print("|---|---|---|---|")
-    for name, seconds, kind, _ in phases:
+    for name, seconds, kind in phases:
         print(f"| {name} | {1000 * seconds / per[kind]:.1f} | {unit[kind]} | {100 * seconds / wall:.1f} % |")
     print(f"fp32 GEMM peak (1024^3 matmul, {args.threads} thread(s)): {peak / 1e9:.1f} GFLOP/s")
     print(

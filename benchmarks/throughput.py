@@ -46,6 +46,29 @@ def _phases() -> dict:
     return {k: v[1] for k, v in timeit._REG.items()}  # total seconds so far, per phase
 
 
+WARMUP = 2000  # env steps before the timed window (and 100 more after it starts)
+
+
+def window_config(env_id: str, algo: str | None, threads: int, steps: int, overrides: list[str]) -> TrainConfig:
+    """The trainer's config for a timed window of ``steps`` env steps after the warm-up, evaluation,
+    checkpoints and logging switched off; ``overrides`` are ``key=value`` strings."""
+    cfg = OmegaConf.merge(
+        OmegaConf.structured(TrainConfig),
+        {
+            "env": {"name": env_id.split("-")[0].lower(), "id": env_id},
+            "algo": algo,
+            "num_threads": threads,
+            "total_steps": WARMUP + 100 + steps,
+            "eval_interval": 10**9,
+            "eval_episodes": 1,
+            "checkpoint_interval": 10**9,
+            "logger": {"wandb": "disabled", "progress": False, "log_interval": 10**9},
+        },
+        OmegaConf.from_dotlist(overrides),
+    )
+    return apply_preset(OmegaConf.to_object(cfg))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="Hopper-v5")
@@ -55,26 +78,11 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3000, help="timed env steps")
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_args()
-    warmup = 2000
-    cfg = OmegaConf.merge(
-        OmegaConf.structured(TrainConfig),
-        {
-            "env": {"name": args.env.split("-")[0].lower(), "id": args.env},
-            "algo": None if args.algo == "none" else args.algo,
-            "num_threads": args.threads,
-            "total_steps": warmup + 100 + args.steps,
-            "eval_interval": 10**9,
-            "eval_episodes": 1,
-            "checkpoint_interval": 10**9,
-            "logger": {"wandb": "disabled", "progress": False, "log_interval": 10**9},
-        },
-        OmegaConf.from_dotlist(args.overrides),
-    )
-    cfg = apply_preset(OmegaConf.to_object(cfg))
+    cfg = window_config(args.env, None if args.algo == "none" else args.algo, args.threads, args.steps, args.overrides)
     with tempfile.TemporaryDirectory() as run_dir:
         trainer = TimedTrainer(cfg, run_dir)
         built = time.perf_counter() - PROCESS_START
-        trainer.start_step = warmup + 100
+        trainer.start_step = WARMUP + 100
         trainer.train()
     (t0, s0, p0), (t1, s1, p1) = trainer.marks["start"], trainer.marks["end"]
     wall = t1 - t0
